@@ -70,21 +70,30 @@ class Mesh:
 
     # ------------------------------------------------------------------ topology
     @cached_property
-    def edges(self) -> np.ndarray:
-        """Unique undirected edges, shape (e, 2), each row sorted (i < j)."""
+    def _edge_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Unique edges, the edge of every half-edge, and faces per edge.
+
+        Edges are encoded as one int64 key ``i * n + j`` (i < j) so that
+        uniqueness is a 1-D sort, not a row-wise ``np.unique(axis=0)``.
+        """
         f = self.faces
         e = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
         e.sort(axis=1)
-        return np.unique(e, axis=0)
+        n = max(self.n_vertices, 1)
+        key = e[:, 0] * n + e[:, 1]
+        uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        edges = np.c_[uniq // n, uniq % n].astype(np.int64)
+        return edges, inv.ravel(), counts
 
-    @cached_property
+    @property
+    def edges(self) -> np.ndarray:
+        """Unique undirected edges, shape (e, 2), each row sorted (i < j), in lexicographic order."""
+        return self._edge_table[0]
+
+    @property
     def edge_face_count(self) -> np.ndarray:
         """Number of faces adjacent to each edge of :attr:`edges`, shape (e,)."""
-        f = self.faces
-        e = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        e.sort(axis=1)
-        _, inv, counts = np.unique(e, axis=0, return_inverse=True, return_counts=True)
-        return counts
+        return self._edge_table[2]
 
     @cached_property
     def adjacency(self) -> sp.csr_matrix:
@@ -110,9 +119,8 @@ class Mesh:
         """
         f = self.faces
         he = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        key = np.sort(he, axis=1)
-        _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-        bnd = he[counts[inv.ravel()] == 1]
+        _, inv, counts = self._edge_table
+        bnd = he[counts[inv] == 1]
         nxt: dict[int, list[int]] = {}
         for a, b in bnd:
             nxt.setdefault(int(a), []).append(int(b))

@@ -22,7 +22,7 @@ def test_core_import_pulls_in_no_gui_module():
     code = (
         "import sys, importlib, pkgutil, bofr_core\n"
         "for m in pkgutil.iter_modules(bofr_core.__path__):\n"
-        "    importlib.import_module('bofr_core.' + m.name)\n"
+        "    if m.name != '__main__': importlib.import_module('bofr_core.' + m.name)\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('PySide6', 'pyvistaqt', 'app', 'matplotlib')"
         " or m.startswith('pyvista.plotting')]\n"
         "print(bad)\n"

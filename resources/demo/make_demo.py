@@ -1,0 +1,36 @@
+"""Generate the bundled demo case: virtual case study A1 of bofr_core.synthetic.
+
+A bent 480 x 350 mm aluminium panel with three holes: the nominal CAD mesh
+(about 1,100 vertices), the free-state SCAN (about 4,000 vertices: exact
+isometric gravity sag, known hole shifts, contour offsets and a dent, 25 um
+scanner noise at 95 %), and the ground truth. Units are millimetres.
+
+Run from the repository root:  python resources/demo/make_demo.py
+"""
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from bofr_core.synthetic import make_case, write_case  # noqa: E402
+
+
+def main() -> None:
+    case = make_case("A1", seed=0)
+    paths = write_case(case, HERE / "_tmp")
+    keep = {"cad": "cad.ply", "scan": "scan.ply", "truth": "truth.json"}
+    for key, name in keep.items():
+        src = paths.get(key)
+        if src is None:
+            src = next(p for k, p in paths.items() if k.startswith(key))
+        shutil.move(str(src), HERE / name)
+    shutil.rmtree(HERE / "_tmp")
+    print(f"demo case: CAD {case.cad.n_vertices} vertices, SCAN {case.scan.n_vertices} vertices -> {HERE}")
+
+
+if __name__ == "__main__":
+    main()
