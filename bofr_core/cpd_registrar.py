@@ -1,0 +1,106 @@
+"""CPD registrar
+=============
+
+The paper's registrar (BOFR-1 and BOFR-2): nonrigid Coherent Point Drift with
+the pre-aligned SCAN vertices as GMM centroids and the CAD vertices as data,
+behind the :class:`~bofr_core.registrar.Registrar` interface.
+
+Parameters searched
+-------------------
+``lam`` (lambda), log scale in [0.1, 1000], initial 2
+    Strength of the motion-coherence regulariser (CPD's trade-off between the
+    likelihood fit and smoothness). Large = stiff.
+``beta``, log scale in [0.3, 5], initial 2
+    Width of the Gaussian smoothness kernel, in units of the CAD's RMS radius
+    (see :mod:`bofr_core.cpd` for the normalisation). Large = only broad,
+    global deformations. Below about 0.3 the kernel's rank (and the cost of
+    every iteration) grows quickly while such local deformations are exactly
+    what must not happen to a part with defects.
+
+The kernel factorisation depends only on the scan and ``beta``: it is cached
+per ``beta``, so evaluations that share a ``beta`` with an earlier one in the
+same process reuse it.
+"""
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+
+from .cpd import KernelFactorization, Normalization, nonrigid_cpd
+from .mesh import Mesh
+from .progress import CancelToken, ProgressCallback
+from .proximity import SurfaceQuery
+from .registrar import Parameter, RegistrationOutput
+
+CPD_PARAMETERS = (
+    Parameter("lam", 0.1, 1000.0, 2.0, True, "CPD smoothness strength lambda: larger is stiffer"),
+    Parameter("beta", 0.3, 5.0, 2.0, True,
+              "CPD kernel width beta, in CAD RMS radii: larger allows only broader deformations"),
+)
+
+
+class CPDRegistrar:
+    """Nonrigid CPD, SCAN -> CAD, as a searchable registrar.
+
+    Parameters
+    ----------
+    w : float
+        Outlier weight in [0, 1).
+    max_iter : int
+        EM iterations at most per registration.
+    tol : float
+        Relative objective change to stop at.
+    """
+
+    name = "cpd"
+
+    def __init__(self, w: float = 0.1, max_iter: int = 150, tol: float = 1e-5) -> None:
+        self.w = float(w)
+        self.max_iter = int(max_iter)
+        self.tol = float(tol)
+        self.parameters: tuple[Parameter, ...] = CPD_PARAMETERS
+        self._kernels: dict[float, KernelFactorization] = {}
+        self._scan: Optional[Mesh] = None
+        self._cad_vertices: Optional[np.ndarray] = None
+
+    def prepare(self, scan: Mesh, cad: Mesh, cad_query: SurfaceQuery) -> None:
+        """Remember the pre-aligned scan and the CAD vertices."""
+        self._scan = scan
+        self._cad_vertices = cad.vertices
+        self._norm = Normalization.from_fixed(cad.vertices)
+        self._moving_normalised = self._norm.forward(scan.vertices)
+        self._kernels.clear()
+
+    def kernel(self, beta: float, cancel: Optional[CancelToken] = None) -> KernelFactorization:
+        """The cached kernel factorisation for ``beta``."""
+        k = self._kernels.get(float(beta))
+        if k is None:
+            k = KernelFactorization.compute(self._moving_normalised, float(beta), cancel=cancel)
+            self._kernels[float(beta)] = k
+        return k
+
+    def register(
+        self,
+        params: dict[str, float],
+        *,
+        progress: Optional[ProgressCallback] = None,
+        cancel: Optional[CancelToken] = None,
+    ) -> RegistrationOutput:
+        """One nonrigid CPD with ``params = {"lam": ..., "beta": ...}``."""
+        if self._scan is None:
+            raise RuntimeError("CPDRegistrar.register called before prepare")
+        lam, beta = float(params["lam"]), float(params["beta"])
+        res = nonrigid_cpd(
+            self._scan.vertices, self._cad_vertices, lam=lam, beta=beta, w=self.w, max_iter=self.max_iter,
+            tol=self.tol, kernel=self.kernel(beta, cancel), progress=progress, cancel=cancel,
+        )
+        # The run may have refined the kernel (more pivots when the regulariser
+        # weakened): keep the refined one so later evaluations start from it.
+        if res.kernel is not None and res.kernel.matches(self._moving_normalised, beta):
+            self._kernels[beta] = res.kernel
+        return RegistrationOutput(
+            vertices=res.vertices, iterations=res.iterations, converged=res.converged, field=res.field,
+            info={"sigma2": res.sigma2, "kernel_rank": res.kernel_rank, "kernel_rel_error": res.kernel_rel_error,
+                  "seconds": res.seconds},
+        )

@@ -1,0 +1,341 @@
+"""Tests of bofr_core.cpd: nonrigid / rigid CPD, kernel factorisation, pycpd agreement."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from pycpd import DeformableRegistration
+from scipy.spatial.transform import Rotation
+
+from bofr_core import cpd as cpd_mod
+from bofr_core.cpd import (
+    SIGMA2_FLOOR,
+    KernelFactorization,
+    Normalization,
+    kernel_for,
+    nonrigid_cpd,
+    rigid_cpd,
+)
+from bofr_core.errors import Cancelled, ConvergenceError, InputError
+from bofr_core.mesh import Mesh
+from bofr_core.progress import CancelToken, Progress
+
+
+# --------------------------------------------------------------------------- fixtures
+def plate(nx: int, ny: int, length: float = 300.0, width: float = 200.0) -> np.ndarray:
+    """Flat grid plate in z = 0, centred at the origin, (nx*ny, 3) mm."""
+    gx, gy = np.meshgrid(np.linspace(-length / 2, length / 2, nx), np.linspace(-width / 2, width / 2, ny))
+    return np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
+
+
+def bent_plate(nx: int = 30, ny: int = 20, sag: float = 5.0) -> np.ndarray:
+    """Grid plate 300 x 200 mm bent along x: z = sag (1 - (x/150)^2)."""
+    p = plate(nx, ny)
+    p[:, 2] = sag * (1.0 - (p[:, 0] / 150.0) ** 2)
+    return p
+
+
+def small_case(seed: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """~300-point noisy bent scan and ~200-point flat CAD on another grid."""
+    rng = np.random.default_rng(seed)
+    Y = plate(20, 15)
+    Y[:, 2] = 5.0 * np.sin(np.pi * (Y[:, 0] + 150.0) / 300.0) + rng.normal(0.0, 0.2, len(Y))
+    X = plate(17, 12)
+    return Y, X
+
+
+# --------------------------------------------------------------------------- behaviour
+def test_flattens_bent_plate() -> None:
+    sag = 5.0
+    Y = bent_plate(30, 20, sag)
+    X = plate(31, 21)  # a different sampling: no exact point correspondences
+    assert np.abs(Y[:, 2]).max() == pytest.approx(sag, rel=0.01)
+    res = nonrigid_cpd(Y, X)
+    assert res.converged and res.stop_reason == "tol"
+    # The sag is undone: max |z| well below 10 % of it (measured ~0.04 mm).
+    assert np.abs(res.vertices[:, 2]).max() < 0.05 * sag
+    # ... without collapsing or stretching the plate in its plane.
+    assert np.allclose(res.vertices[:, :2].min(axis=0), [-150.0, -100.0], atol=2.0)
+    assert np.allclose(res.vertices[:, :2].max(axis=0), [150.0, 100.0], atol=2.0)
+    # A rigid registration cannot do this: the test is about the nonrigid part.
+    _, rig = rigid_cpd(Y, X)
+    assert np.abs(rig.vertices[:, 2]).max() > 0.3 * sag
+
+
+def test_matches_pycpd_exact() -> None:
+    """Same normalised inputs, lam = alpha, beta, w, 30 iterations, tol = 0."""
+    Y, X = small_case()
+    norm = Normalization.from_fixed(X)
+    Xn, Yn = norm.forward(X), norm.forward(Y)
+    for w in (0.1, 0.0):
+        reg = DeformableRegistration(X=Xn, Y=Yn, alpha=2.0, beta=2.0, w=w, max_iterations=30, tolerance=0.0,
+                                     sigma2=None)
+        TY, _ = reg.register()
+        assert reg.iteration == 30
+        res = nonrigid_cpd(Y, X, lam=2.0, beta=2.0, w=w, max_iter=30, tol=0.0)
+        assert res.iterations == 30
+        ours = norm.forward(res.vertices)
+        rms = math.sqrt(((ours - TY) ** 2).sum(axis=1).mean())
+        moved = math.sqrt(((TY - Yn) ** 2).sum(axis=1).mean())
+        assert moved > 0.02                      # the reference really deformed the scan
+        assert rms < 1e-4, f"w={w}: RMS {rms:.2e} (normalised) from pycpd"   # measured ~5e-6
+        assert res.sigma2 == pytest.approx(reg.sigma2, rel=1e-3)
+
+
+def test_deterministic_bit_identical() -> None:
+    Y, X = small_case()
+    a = nonrigid_cpd(Y, X, max_iter=40, tol=0.0)
+    b = nonrigid_cpd(Y, X, max_iter=40, tol=0.0)
+    assert np.array_equal(a.vertices, b.vertices)
+    assert a.objective == b.objective and a.sigma2 == b.sigma2
+    z = plate(7, 5)
+    assert np.array_equal(a.field(z), b.field(z))
+    ma, ra = rigid_cpd(Y, X)
+    mb, rb = rigid_cpd(Y, X)
+    assert np.array_equal(ma, mb) and np.array_equal(ra.vertices, rb.vertices)
+
+
+def test_cancel_within_one_iteration() -> None:
+    Y, X = small_case()
+    token = CancelToken()
+    calls: list[int] = []
+
+    def cb(ev: Progress) -> None:
+        calls.append(int(ev.done))
+        if ev.done == 3:
+            token.cancel()
+
+    with pytest.raises(Cancelled):
+        nonrigid_cpd(Y, X, max_iter=50, tol=0.0, progress=cb, cancel=token)
+    assert calls[:3] == [1, 2, 3]
+    assert len(calls) - 3 <= 1        # at most one more callback after cancelling
+
+    token2 = CancelToken()
+    calls2: list[int] = []
+
+    def cb2(ev: Progress) -> None:
+        calls2.append(int(ev.done))
+        if ev.done == 3:
+            token2.cancel()
+
+    with pytest.raises(Cancelled):
+        rigid_cpd(Y, X, max_iter=50, tol=0.0, progress=cb2, cancel=token2)
+    assert len(calls2) - 3 <= 1
+
+
+def test_progress_events() -> None:
+    Y, X = small_case()
+    events: list[Progress] = []
+    res = nonrigid_cpd(Y, X, max_iter=7, tol=0.0, progress=events.append)
+    assert [e.done for e in events] == list(range(1, 8))
+    assert all(e.stage == "cpd" and e.total == 7 for e in events)
+    assert [e.data["objective"] for e in events] == res.objective
+    assert events[-1].data["sigma2"] == res.sigma2
+    assert all(e.data["sigma2"] > 0 for e in events)
+
+
+def test_tol_zero_runs_exactly_max_iter_and_tol_stops_early() -> None:
+    Y, X = small_case()
+    res = nonrigid_cpd(Y, X, max_iter=25, tol=0.0)
+    assert res.iterations == 25 and len(res.objective) == 25
+    assert not res.converged and res.stop_reason == "max_iter"
+    early = nonrigid_cpd(Y, X, max_iter=500, tol=1e-4)
+    assert early.converged and early.stop_reason == "tol" and early.iterations < 500
+    L = early.objective
+    assert abs(L[-1] - L[-2]) / abs(L[-1]) < 1e-4
+    assert all(abs(L[i] - L[i - 1]) / abs(L[i]) >= 1e-4 for i in range(1, len(L) - 1))
+    # the objective (NLL + regulariser) decreases under EM
+    assert all(b <= a + 1e-9 * abs(a) for a, b in zip(L[1:], L[2:]))
+    zero = nonrigid_cpd(Y, X, max_iter=0)
+    assert zero.iterations == 0 and np.allclose(zero.vertices, Y, rtol=0, atol=1e-12)
+
+
+def test_field_reproduces_vertices_and_carries_to_full_resolution() -> None:
+    sag = 5.0
+    full = bent_plate(59, 39, sag)
+    ij = np.arange(full.shape[0]).reshape(39, 59)[::2, ::2].ravel()   # decimated scan: 30 x 20
+    dec = full[ij]
+    X = plate(31, 21)
+    res = nonrigid_cpd(dec, X)
+    # at the moving points the field reproduces the registered points
+    assert np.abs(res.field.apply(dec) - res.vertices).max() < 1e-8
+    assert np.abs(dec + res.field(dec) - res.vertices).max() < 1e-8
+    # carried to the full-resolution scan it flattens it too
+    moved = res.field.apply(full)
+    assert np.abs(moved[:, 2]).max() < 0.05 * sag
+    # and the registration of the full scan's decimated vertices is consistent
+    assert np.abs(moved[ij] - res.vertices).max() < 1e-8
+    # rigid field
+    mat, rig = rigid_cpd(dec, X)
+    assert np.abs(rig.field.apply(dec) - rig.vertices).max() < 1e-9
+    assert np.allclose(rig.field.apply(dec), dec @ mat[:3, :3].T + mat[:3, 3])
+
+
+def test_rigid_recovers_rotation_and_translation() -> None:
+    B = plate(25, 18)
+    B[:, 2] = 10.0 * np.exp(-((B[:, 0] - 30.0) ** 2 + (B[:, 1] + 20.0) ** 2) / (2 * 30.0 ** 2))  # a bump
+    rng = np.random.default_rng(3)
+    R = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0)).as_matrix()
+    t = np.array([5.0, -3.0, 4.0])
+    # Same vertices with 0.05 mm noise. (Point-to-point CPD between *different*
+    # samplings of a surface is biased by the CAD's vertex lattice -- pycpd finds
+    # the same ~2 deg local minimum for a checkerboard subset -- so that is not a
+    # test of the rigid solver.)
+    moving = B @ R.T + t + rng.normal(0.0, 0.05, B.shape)
+    mat, res = rigid_cpd(moving, B)
+    # mat maps moving onto fixed: it must be the inverse of (R, t)
+    rot_err = np.rad2deg(Rotation.from_matrix(mat[:3, :3] @ R).magnitude())
+    assert rot_err < 0.02                                    # measured 0.003 deg
+    assert np.abs(mat[:3, :3] @ t + mat[:3, 3]).max() < 0.02  # mm, measured 0.003
+    assert np.allclose(mat[3], [0, 0, 0, 1])
+    assert np.linalg.det(mat[:3, :3]) == pytest.approx(1.0)
+    assert np.abs(res.vertices - B).max() < 0.3
+    # optional scale
+    mat_s, _ = rigid_cpd(B * 1.05, B, scale=True)
+    assert np.linalg.det(mat_s[:3, :3]) ** (1 / 3) == pytest.approx(1 / 1.05, rel=1e-4)
+
+
+def test_sigma2_floor_stops() -> None:
+    B = plate(12, 9)
+    B[:, 2] = 0.01 * B[:, 0] ** 2 / 150.0
+    res = nonrigid_cpd(B, B, w=0.0, max_iter=500)
+    assert res.stop_reason == "sigma2_floor" and res.sigma2 == SIGMA2_FLOOR and res.iterations < 500
+    assert np.abs(res.vertices - B).max() < 1e-3
+
+
+def test_bad_settings_raise_input_error() -> None:
+    Y, X = small_case()
+    cases = [
+        (dict(w=1.0), "w"), (dict(w=-0.1), "w"), (dict(w=float("nan")), "w"),
+        (dict(lam=0.0), "lambda"), (dict(lam=-1.0), "lambda"), (dict(lam=float("inf")), "lambda"),
+        (dict(beta=0.0), "beta"), (dict(beta=-2.0), "beta"),
+        (dict(max_iter=-1), "max_iter"), (dict(max_iter=2.5), "max_iter"), (dict(tol=-1e-3), "tol"),
+        (dict(rank=0), "rank"),
+    ]
+    for kw, word in cases:
+        with pytest.raises(InputError, match=word):
+            nonrigid_cpd(Y, X, **kw)
+    bad = Y.copy()
+    bad[5, 1] = np.nan
+    with pytest.raises(InputError, match="moving.*NaN"):
+        nonrigid_cpd(bad, X)
+    with pytest.raises(InputError, match="fixed.*NaN"):
+        nonrigid_cpd(Y, np.where(np.arange(len(X))[:, None] == 2, np.inf, X))
+    with pytest.raises(InputError, match=r"\(n, 3\)"):
+        nonrigid_cpd(Y[:, :2], X)
+    with pytest.raises(InputError, match="coincide"):
+        nonrigid_cpd(Y, np.ones((10, 3)))
+    with pytest.raises(InputError, match="w"):
+        rigid_cpd(Y, X, w=1.5)
+    with pytest.raises(InputError, match="NaN"):
+        rigid_cpd(bad, X)
+
+
+def test_accepts_meshes() -> None:
+    Y, X = small_case()
+    a = nonrigid_cpd(Y, X, max_iter=5, tol=0.0)
+    b = nonrigid_cpd(Mesh(Y, np.zeros((0, 3))), Mesh(X, np.zeros((0, 3))), max_iter=5, tol=0.0)
+    assert np.array_equal(a.vertices, b.vertices)
+
+
+# --------------------------------------------------------------------------- kernel
+def test_kernel_factorization_accuracy() -> None:
+    Y, X = small_case()
+    Yn = Normalization.from_fixed(X).forward(Y)
+    beta = 0.5
+    G = np.exp(-((Yn[:, None, :] - Yn[None, :, :]) ** 2).sum(-1) / (2 * beta ** 2))
+    for tol in (1e-3, 1e-6, 1e-10):
+        k = KernelFactorization.compute(Yn, beta, tol=tol)
+        R = G - k.U @ k.U.T
+        assert np.trace(R) / len(Yn) == pytest.approx(k.trace_rel_error, rel=1e-6, abs=1e-14)
+        assert k.trace_rel_error <= tol
+        assert np.linalg.eigvalsh(R).min() > -1e-10          # PSD residual ...
+        assert np.linalg.eigvalsh(R).max() <= k.residual_trace + 1e-12   # ... bounded by its trace
+        assert k.rel_error == pytest.approx(np.linalg.norm(R) / np.linalg.norm(G), rel=1e-6, abs=1e-14)
+        # the extension reproduces U at the points
+        ext = np.exp(-((Yn[:, None, :] - k.centers[None]) ** 2).sum(-1) / (2 * beta ** 2)) @ k.E
+        assert np.abs(ext - k.U).max() < 1e-8
+    coarse = KernelFactorization.compute(Yn, beta, tol=1e-3)
+    fine = coarse.refine(1e-10)
+    direct = KernelFactorization.compute(Yn, beta, tol=1e-10)
+    assert fine.rank > coarse.rank and np.array_equal(fine.pivots, direct.pivots)
+    assert np.allclose(fine.U, direct.U, atol=1e-12)
+    capped = KernelFactorization.compute(Yn, beta, tol=0.0, max_rank=7)
+    assert capped.rank == 7 and capped.saturated and capped.trace_rel_error > 1e-6
+
+
+def test_kernel_reuse_and_mismatch() -> None:
+    Y, X = small_case()
+    k = kernel_for(Y, X, 2.0)
+    a = nonrigid_cpd(Y, X, beta=2.0, max_iter=20, tol=0.0)
+    b = nonrigid_cpd(Y, X, beta=2.0, max_iter=20, tol=0.0, kernel=k)
+    assert np.array_equal(a.vertices, b.vertices)
+    # the (possibly refined) kernel of a run can be reused for another lambda
+    c = nonrigid_cpd(Y, X, lam=5.0, beta=2.0, max_iter=20, tol=0.0, kernel=b.kernel)
+    assert c.kernel.rank >= b.kernel.rank
+    with pytest.raises(InputError, match="kernel"):
+        nonrigid_cpd(Y, X, beta=1.0, kernel=k)
+    with pytest.raises(InputError, match="kernel"):
+        nonrigid_cpd(Y + 1.0, X, beta=2.0, kernel=k)
+
+
+def test_kernel_leak_control() -> None:
+    """Without refinement the truncated kernel drifts from exact CPD; with it, it does not."""
+    Y, X = small_case()
+    norm = Normalization.from_fixed(X)
+    reg = DeformableRegistration(X=norm.forward(X), Y=norm.forward(Y), alpha=2.0, beta=2.0, w=0.1,
+                                 max_iterations=30, tolerance=0.0)
+    TY, _ = reg.register()
+    ref = norm.inverse(TY)
+    loose = nonrigid_cpd(Y, X, max_iter=30, tol=0.0, kernel_leak=None)
+    tight = nonrigid_cpd(Y, X, max_iter=30, tol=0.0)
+    err_loose = np.abs(loose.vertices - ref).max()
+    err_tight = np.abs(tight.vertices - ref).max()
+    assert loose.kernel_leak > 1e-2 and tight.kernel_leak <= 1e-4
+    assert tight.kernel_rank > loose.kernel_rank
+    assert err_tight < 0.01 * err_loose and err_tight < 0.01   # mm
+
+
+def test_truncated_estep_matches_dense() -> None:
+    Y, X = small_case()
+    sparse = nonrigid_cpd(Y, X, max_iter=100, tol=0.0)
+    dense = nonrigid_cpd(Y, X, max_iter=100, tol=0.0, truncation=None)
+    assert sparse.sparse_iterations > 20 and dense.sparse_iterations == 0
+    assert np.abs(sparse.vertices - dense.vertices).max() < 1e-4    # mm
+    assert sparse.sigma2 == pytest.approx(dense.sigma2, rel=1e-6)
+
+
+def test_w_zero_and_tiny_w_with_far_point_match_pycpd() -> None:
+    """w = 0 / w = 1e-40 (outlier constant ~0: the underflow-safe shifted E-step) with a far CAD point."""
+    Y, X = small_case()
+    Xf = np.vstack([X, [[0.0, 0.0, 400.0]]])
+    norm = Normalization.from_fixed(Xf)
+    for w in (0.0, 1e-40):
+        res = nonrigid_cpd(Y, Xf, w=w, max_iter=30, tol=0.0)
+        assert np.all(np.isfinite(res.vertices)) and all(math.isfinite(v) for v in res.objective)
+        reg = DeformableRegistration(X=norm.forward(Xf), Y=norm.forward(Y), alpha=2.0, beta=2.0, w=w,
+                                     max_iterations=30, tolerance=0.0)
+        TY, _ = reg.register()
+        assert np.abs(norm.forward(res.vertices) - TY).max() < 1e-4
+    # with w = 0 the far point must be explained and drags the scan up; with a tiny w it is an outlier
+    assert np.abs(nonrigid_cpd(Y, Xf, w=0.0, max_iter=30, tol=0.0).vertices[:, 2]).max() > 5.0
+    assert np.abs(nonrigid_cpd(Y, Xf, w=1e-40, max_iter=30, tol=0.0).vertices[:, 2]).max() < 1.0
+
+
+def test_nonfinite_update_raises_convergence_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    Y, X = small_case()
+    monkeypatch.setattr(cpd_mod, "_sigma2_update", lambda *a, **k: float("nan"))
+    with pytest.raises(ConvergenceError):
+        nonrigid_cpd(Y, X, max_iter=5)
+
+
+def test_normalization() -> None:
+    Y, X = small_case()
+    n = Normalization.from_fixed(X)
+    Xn = n.forward(X)
+    assert np.allclose(Xn.mean(axis=0), 0.0, atol=1e-12)
+    assert math.sqrt((Xn ** 2).sum(axis=1).mean()) == pytest.approx(1.0)
+    assert np.allclose(n.inverse(n.forward(Y)), Y, atol=1e-12)
+    res = nonrigid_cpd(Y, X, max_iter=3, tol=0.0)
+    assert res.normalization is not None and np.array_equal(res.normalization.c, n.c)
