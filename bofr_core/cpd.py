@@ -110,8 +110,6 @@ Same inputs -> bit-identical outputs.
 """
 from __future__ import annotations
 
-import ctypes
-import glob
 import hashlib
 import math
 import os
@@ -125,6 +123,7 @@ from typing import Any, Iterator, Optional
 import numpy as np
 import scipy.linalg as sla
 from scipy.spatial import cKDTree
+from threadpoolctl import threadpool_limits
 
 from .errors import ConvergenceError, InputError
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
@@ -168,72 +167,33 @@ _D = 3
 # setting afterwards. A side benefit: results no longer depend on the BLAS
 # thread count. If no OpenBLAS is found this is a no-op.
 _BLAS_LOCK = threading.Lock()
-_BLAS_STATE = {"depth": 0, "saved": None}
-_BLAS_FUNCS: Optional[list] = None
-
-
-def _find_openblas() -> list:
-    global _BLAS_FUNCS
-    if _BLAS_FUNCS is not None:
-        return _BLAS_FUNCS
-    paths: set[str] = set()
-    try:
-        with open("/proc/self/maps") as f:
-            for line in f:
-                part = line.split()
-                if len(part) >= 6 and "openblas" in os.path.basename(part[-1]).lower():
-                    paths.add(part[-1])
-    except OSError:
-        pass
-    if not paths:  # not Linux: look next to numpy / scipy
-        import scipy
-        for mod in (np, scipy):
-            base = os.path.dirname(os.path.dirname(mod.__file__))
-            for pat in ("numpy.libs", "scipy.libs", "numpy/.libs", "scipy/.libs", "numpy/.dylibs", "scipy/.dylibs"):
-                paths.update(glob.glob(os.path.join(base, pat, "*openblas*")))
-    funcs = []
-    for path in sorted(paths):
-        try:
-            lib = ctypes.CDLL(path)
-        except OSError:
-            continue
-        for pre in ("scipy_", ""):
-            for suf in ("64_", ""):
-                g = getattr(lib, f"{pre}openblas_get_num_threads{suf}", None)
-                st = getattr(lib, f"{pre}openblas_set_num_threads{suf}", None)
-                if g is not None and st is not None:
-                    g.restype = ctypes.c_int
-                    st.argtypes = [ctypes.c_int]
-                    funcs.append((g, st))
-                    break
-            else:
-                continue
-            break
-    _BLAS_FUNCS = funcs
-    return funcs
+_BLAS_STATE: dict[str, Any] = {"depth": 0, "limiter": None}
 
 
 @contextmanager
 def _blas_threads(n: Optional[int]) -> Iterator[None]:
-    """Limit OpenBLAS to ``n`` threads inside the block (None: leave as is)."""
+    """Limit BLAS to ``n`` threads inside the block (None: leave as is).
+
+    The E-step and M-step products are small; with several processes on two
+    cores, multi-threaded BLAS was measured 8x slower than one thread.
+    threadpoolctl's limit is process-wide, so it is taken under a lock and
+    nested blocks keep the outermost limit.
+    """
     if n is None:
         yield
         return
     with _BLAS_LOCK:
-        funcs = _find_openblas()
         if _BLAS_STATE["depth"] == 0:
-            _BLAS_STATE["saved"] = [g() for g, _ in funcs]
-            for _, st in funcs:
-                st(int(n))
+            _BLAS_STATE["limiter"] = threadpool_limits(limits=int(n), user_api="blas")
         _BLAS_STATE["depth"] += 1
     try:
         yield
     finally:
         with _BLAS_LOCK:
             _BLAS_STATE["depth"] -= 1
-            if _BLAS_STATE["depth"] == 0:
-                for (_, st), k in zip(funcs, _BLAS_STATE["saved"] or []):
-                    st(int(k))
+            if _BLAS_STATE["depth"] == 0 and _BLAS_STATE.get("limiter") is not None:
+                _BLAS_STATE["limiter"].restore_original_limits()
+                _BLAS_STATE["limiter"] = None
 
 
 # ============================================================================ helpers
