@@ -190,6 +190,21 @@ class AlignmentResult:
         }
 
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "AlignmentResult":
+        """Inverse of :meth:`to_dict`."""
+
+        def f(v: Any) -> float:
+            return float("nan") if v is None else float(v)
+
+        return cls(
+            transform=np.asarray(d["transform"], dtype=np.float64), score=f(d.get("score")),
+            runner_up_score=d.get("runner_up_score"), ambiguous=bool(d.get("ambiguous", False)),
+            runner_up_angle_deg=d.get("runner_up_angle_deg"), hypotheses=list(d.get("hypotheses", [])),
+            rms_mm=f(d.get("rms_mm")), median_mm=f(d.get("median_mm")),
+        )
+
+
 def _jsonable(obj: Any) -> Any:
     """Recursively turn numpy scalars/arrays into plain Python values."""
     if isinstance(obj, dict):

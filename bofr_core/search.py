@@ -213,6 +213,22 @@ class Evaluation:
         )
         return d
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], param_names: list[str]) -> "Evaluation":
+        """Inverse of :meth:`to_dict` (no vertices); ``param_names`` from ``SearchResult.parameters``."""
+
+        def f(key: str) -> float:
+            v = d.get(key)
+            return float("nan") if v is None else float(v)
+
+        return cls(
+            index=int(d["index"]), params={n: float(d[n]) for n in param_names},
+            hausdorff=f("hausdorff"), strain=f("strain"), stretch=f("stretch"), qos=f("qos"),
+            max_vertex_strain=f("max_vertex_strain"), iterations=int(d.get("iterations", 0)),
+            seconds=f("seconds"), ok=bool(d["ok"]), error=d.get("error"), feasible=bool(d.get("feasible", True)),
+            warm_start_from=d.get("warm_start_from"),
+        )
+
 
 @dataclass
 class SearchSettings:
@@ -356,6 +372,20 @@ class SearchResult:
             "nomad_parameters": list(self.nomad_parameters),
             "settings": dict(self.settings),
         }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SearchResult":
+        """Inverse of :meth:`to_dict` (evaluations without vertices)."""
+        names = [p["name"] for p in d.get("parameters", [])]
+        return cls(
+            evaluations=[Evaluation.from_dict(e, names) for e in d["evaluations"]],
+            pareto=[int(i) for i in d["pareto"]], selected=d.get("selected"),
+            selection_reason=d.get("selection_reason", ""), cancelled=bool(d.get("cancelled", False)),
+            objectives=tuple(d.get("objectives", ("hausdorff", "strain"))), parameters=list(d.get("parameters", [])),
+            nomad_pareto=[int(i) for i in d.get("nomad_pareto", [])], seconds=float(d.get("seconds", 0.0)),
+            stop_reason=d.get("stop_reason", ""), nomad_parameters=list(d.get("nomad_parameters", [])),
+            settings=dict(d.get("settings", {})), recommended=d.get("recommended"),
+        )
 
 
 # --------------------------------------------------------------------------- front & selection

@@ -1,0 +1,336 @@
+"""Command line
+============
+
+``bofr register``  one rigid pre-alignment and one nonrigid CPD run.
+``bofr inspect``   the full inspection: search, selection, defects, outputs.
+``bofr demo``      ``bofr inspect`` on the bundled demo case.
+``bofr synth``     write a virtual case study with known defects.
+
+Exit codes: 0 ok, 2 bad input (message on stderr), 1 other failure, 130
+cancelled (Ctrl-C).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Optional, Sequence, TextIO
+
+import numpy as np
+
+from . import __version__
+from .errors import BofrError, Cancelled, InputError
+from .progress import Progress
+
+EXIT_OK, EXIT_FAILURE, EXIT_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
+DEMO_DIR = Path(__file__).resolve().parents[1] / "resources" / "demo"
+
+
+class ProgressPrinter:
+    """Progress lines on stderr: rewritten in place on a terminal, one line per
+    event (throttled) otherwise."""
+
+    def __init__(self, stream: TextIO = sys.stderr, quiet: bool = False, min_interval: float = 0.5) -> None:
+        self.stream = stream
+        self.quiet = quiet
+        self.tty = bool(getattr(stream, "isatty", lambda: False)())
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.min_interval = min_interval
+        self.width = 0
+
+    def __call__(self, ev: Progress) -> None:
+        if self.quiet:
+            return
+        now = time.perf_counter()
+        final = ev.total is not None and ev.done >= ev.total
+        if ev.stage == "cpd" and not final and now - self.last < self.min_interval:
+            return
+        self.last = now
+        elapsed = now - self.t0
+        line = f"[{elapsed:6.1f} s] {ev.stage}: {ev.message}"
+        if ev.stage == "search" and ev.total:
+            frac = ev.done / ev.total
+            eta = elapsed / frac - elapsed if frac > 0 else float("nan")
+            line = f"[{elapsed:6.1f} s] evaluation {int(ev.done)} of {int(ev.total)}  {ev.message}  ETA {eta:5.0f} s"
+        if self.tty:
+            pad = max(0, self.width - len(line))
+            self.stream.write("\r" + line + " " * pad)
+            self.width = len(line)
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    def done(self) -> None:
+        if self.tty and not self.quiet and self.width:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# --------------------------------------------------------------------- register
+def cmd_register(args: argparse.Namespace) -> int:
+    from .align import AlignmentResult, align_rigid
+    from .cpd import nonrigid_cpd
+    from .criteria import evaluate
+    from .io import atomic_write_text, write_mesh
+    from .pipeline import load_mesh, to_json
+    from .proximity import SurfaceQuery
+
+    out = Path(args.output)
+    if out.suffix.lower() not in (".ply", ".stl"):
+        raise InputError(f"-o {out}: the registered scan is written as .ply or .stl")
+    pr = ProgressPrinter(quiet=args.quiet)
+    t_all = time.perf_counter()
+    t0 = time.perf_counter()
+    cad, cad_info = load_mesh(args.cad)
+    scan, scan_info = load_mesh(args.scan)
+    _refuse_overwrite(out, args.cad, args.scan)
+    if args.json:
+        _refuse_overwrite(Path(args.json), args.cad, args.scan)
+    t_read = time.perf_counter() - t0
+    cad_query = SurfaceQuery(cad)
+    t0 = time.perf_counter()
+    al = AlignmentResult.identity() if args.no_align else align_rigid(scan, cad, cad_query=cad_query, progress=pr)
+    aligned = al.apply(scan.vertices)
+    t_align = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = nonrigid_cpd(aligned, cad.vertices, lam=args.lam, beta=args.beta, w=args.w, max_iter=args.max_iter,
+                       tol=args.tol, progress=pr)
+    t_cpd = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    rest = scan.copy(vertices=aligned)
+    crit = evaluate(rest, res.vertices, cad, noise=args.noise, cad_query=cad_query)
+    t_crit = time.perf_counter() - t0
+    pr.done()
+    registered = scan.copy(vertices=res.vertices)
+    write_mesh(out, registered, point_data={"distance": crit.reg_to_cad, "strain": crit.vertex_strain},
+               comment=f"BOFR Inspect {__version__} nonrigid CPD lam={args.lam} beta={args.beta} w={args.w}")
+    doc = {
+        "format": "bofr-register-result", "version": __version__, "units": "mm",
+        "inputs": {"cad": cad_info.__dict__, "scan": scan_info.__dict__},
+        "settings": {"lam": args.lam, "beta": args.beta, "w": args.w, "max_iter": args.max_iter, "tol": args.tol,
+                     "align": not args.no_align, "noise": args.noise},
+        "alignment": al.to_dict(),
+        "iterations": res.iterations, "converged": res.converged,
+        "kernel_rank": res.kernel_rank, "kernel_rel_error": res.kernel_rel_error,
+        **crit.scalars(),
+        "output": str(out),
+        "timing": {"read_s": t_read, "align_s": t_align, "cpd_s": t_cpd, "criteria_s": t_crit,
+                   "total_s": time.perf_counter() - t_all},
+    }
+    if args.json:
+        atomic_write_text(Path(args.json), to_json(doc))
+    if not args.quiet:
+        print(f"registered {scan.n_vertices} vertices in {res.iterations} iterations "
+              f"({'converged' if res.converged else 'max iterations'}), {t_cpd:.2f} s")
+        print(f"Hausdorff {crit.hausdorff:.4f} mm  strain {crit.strain:.5f}  stretch {crit.stretch:.5f} mm  "
+              f"QoS {crit.qos:.1f} %")
+        print(f"wrote {out}" + (f" and {args.json}" if args.json else ""))
+    return EXIT_OK
+
+
+def _refuse_overwrite(out: Path, *inputs: str) -> None:
+    for i in inputs:
+        if Path(i).exists() and out.resolve() == Path(i).resolve():
+            raise InputError(f"refusing to overwrite the input file {i}: choose another output path")
+
+
+# ---------------------------------------------------------------------- inspect
+def _settings_from(args: argparse.Namespace):
+    from .pipeline import InspectionSettings
+
+    bounds = {}
+    for spec in args.bounds or []:
+        try:
+            name, rng = spec.split("=", 1)
+            lo, hi = (float(x) for x in rng.split(":"))
+        except ValueError:
+            raise InputError(f"--bounds {spec!r}: write NAME=LOW:HIGH, e.g. lam=0.1:100") from None
+        bounds[name.strip()] = (lo, hi)
+    return InspectionSettings(
+        method=args.method, evals=args.evals, tolerance=args.tolerance, noise=args.noise, w=args.w,
+        seed=args.seed, align=not args.no_align, select=args.select, max_scan_triangles=args.max_scan_triangles,
+        workers=args.workers, elastic_limit=args.elastic_limit, bounds=bounds,
+    )
+
+
+def cmd_inspect(args: argparse.Namespace, cad: Optional[Path] = None, scan: Optional[Path] = None) -> int:
+    from .pipeline import run_inspection, write_outputs
+
+    cad = Path(cad or args.cad)
+    scan = Path(scan or args.scan)
+    settings = _settings_from(args)
+    settings.validate()
+    outdir = Path(args.output)
+    for p in (cad, scan):
+        if outdir.exists() and p.exists() and outdir.resolve() == p.resolve():
+            raise InputError(f"-o {outdir} is an input file: give a directory for the outputs")
+    pr = ProgressPrinter(quiet=args.quiet)
+    insp = run_inspection(cad, scan, settings, progress=pr)
+    pr.done()
+    paths = write_outputs(insp, outdir, inputs=(cad, scan))
+    if getattr(args, "report", False):
+        # The renderer lives outside the core (it needs matplotlib, reportlab and
+        # pyvista's plotting, which the core must never import): load it by name.
+        import importlib
+
+        try:
+            report = importlib.import_module("bofr_report")
+        except ImportError as exc:
+            raise InputError(
+                f"--report cannot run ({exc}): install the report extra: pip install -e '.[report]'"
+            ) from None
+        paths.update(report.write_report(insp, outdir))
+    if not args.quiet:
+        print(summary(insp))
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return EXIT_OK
+
+
+def summary(insp) -> str:
+    """Readable summary of an inspection for stdout."""
+    s = insp.search
+    ev = s.evaluations[insp.selected]
+    params = ", ".join(f"{k} = {v:.4g}" for k, v in ev.params.items())
+    lines = [
+        f"BOFR Inspect {__version__}: {insp.scan_info.name} against {insp.cad_info.name} "
+        f"(method {insp.settings.method}, {len(s.evaluations)} evaluations, {len(s.pareto)} on the Pareto front"
+        + (", CANCELLED" if s.cancelled else "") + ")",
+        f"selected evaluation {insp.selected}: {params}",
+        f"  {s.selection_reason}",
+        f"  Hausdorff {insp.criteria.hausdorff:.4f} mm, strain {insp.criteria.strain:.2e}, "
+        f"QoS {insp.criteria.qos:.1f} % of vertices beyond {insp.settings.noise * 1000:.0f} um",
+    ]
+    for w in insp.warnings:
+        lines.append(f"warning: {w}")
+    lines.append(insp.defects.summary())
+    lines.append(f"total {insp.timing['total_s']:.1f} s")
+    return "\n".join(lines)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    cad, scan = DEMO_DIR / "cad.ply", DEMO_DIR / "scan.ply"
+    if not cad.exists() or not scan.exists():
+        raise InputError(f"the demo case is missing from {DEMO_DIR}: run resources/demo/make_demo.py or reinstall")
+    return cmd_inspect(args, cad, scan)
+
+
+def cmd_synth(args: argparse.Namespace) -> int:
+    from .synthetic import CASES, make_case, write_case
+
+    if args.case not in CASES:
+        raise InputError(f"unknown case {args.case!r}: choose one of {', '.join(CASES)}")
+    case = make_case(args.case, seed=args.seed, pose=args.pose)
+    paths = write_case(case, Path(args.output))
+    if not args.quiet:
+        print(f"case {case.name}: CAD {case.cad.n_vertices} vertices, SCAN {case.scan.n_vertices} vertices, "
+              f"{len(case.defects)} known defects")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return EXIT_OK
+
+
+# ----------------------------------------------------------------------- parser
+def _add_inspect_options(p: argparse.ArgumentParser) -> None:
+    from .pipeline import DEFAULT_METHOD, METHODS
+
+    p.add_argument("-o", "--output", required=True, help="output directory (created)")
+    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+                   help=f"registrar and objectives (default {DEFAULT_METHOD})")
+    p.add_argument("--evals", type=int, default=50, help="black-box evaluation budget (default 50)")
+    p.add_argument("--tolerance", type=float, default=1.0, help="profile tolerance, mm (default 1.0)")
+    p.add_argument("--noise", type=float, default=0.025, help="scanner noise / QoS threshold, mm (default 0.025)")
+    p.add_argument("--w", type=float, default=0.1, help="CPD outlier weight in [0, 1) (default 0.1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
+    p.add_argument("--no-align", action="store_true", help="skip the rigid pre-alignment")
+    p.add_argument("--select", type=int, default=None, metavar="INDEX",
+                   help="show this evaluation instead of the recommended member")
+    p.add_argument("--max-scan-triangles", type=int, default=20_000,
+                   help="simplify scans with more triangles before the search (default 20000)")
+    p.add_argument("--workers", type=int, default=2, help="parallel evaluation processes (default 2)")
+    p.add_argument("--elastic-limit", action="store_true",
+                   help="members needing strain beyond yield/E (Al 7050) are infeasible")
+    p.add_argument("--bounds", action="append", metavar="NAME=LOW:HIGH",
+                   help="search bounds of one parameter, e.g. lam=0.1:100 (repeatable)")
+    p.add_argument("--report", action="store_true", help="also write report.pdf, report.html and deviations.csv")
+    p.add_argument("--quiet", action="store_true", help="no progress and no summary")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="bofr", description="BOFR Inspect: fixtureless inspection of compliant "
+                                     "parts by bi-objective flexible registration. Units are millimetres.")
+    parser.add_argument("--version", action="version", version=f"bofr {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("register", help="pre-align and run one nonrigid CPD registration")
+    r.add_argument("cad", help="nominal CAD mesh (STL, OFF, PLY, OBJ, VTK, VTP)")
+    r.add_argument("scan", help="free-state scan mesh")
+    r.add_argument("-o", "--output", required=True, help="registered scan (.ply or .stl)")
+    r.add_argument("--lam", type=float, default=2.0, help="CPD smoothness strength lambda (default 2)")
+    r.add_argument("--beta", type=float, default=2.0, help="CPD kernel width beta, normalised units (default 2)")
+    r.add_argument("--w", type=float, default=0.1, help="outlier weight in [0, 1) (default 0.1)")
+    r.add_argument("--max-iter", type=int, default=150, help="maximum CPD iterations (default 150)")
+    r.add_argument("--tol", type=float, default=1e-5,
+                   help="relative objective change to stop at (default 1e-5; 0 runs exactly --max-iter)")
+    r.add_argument("--noise", type=float, default=0.025, help="QoS threshold, mm (default 0.025)")
+    r.add_argument("--no-align", action="store_true", help="skip the rigid pre-alignment")
+    r.add_argument("--json", help="also write a JSON with transform, iterations, criteria and timings")
+    r.add_argument("--quiet", action="store_true", help="no progress and no summary")
+    r.set_defaults(func=cmd_register)
+
+    i = sub.add_parser("inspect", help="full inspection: search, selection, defects")
+    i.add_argument("cad", help="nominal CAD mesh")
+    i.add_argument("scan", help="free-state scan mesh")
+    _add_inspect_options(i)
+    i.set_defaults(func=cmd_inspect)
+
+    d = sub.add_parser("demo", help="bofr inspect on the bundled demo case")
+    _add_inspect_options(d)
+    d.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("synth", help="write a virtual case study with known defects")
+    s.add_argument("case", help="A1, A2, A3, B, C or D")
+    s.add_argument("-o", "--output", required=True, help="output directory")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--pose", action="store_true", help="apply a random rigid scanner pose")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_synth)
+    return parser
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Entry point of the ``bofr`` console script."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except InputError as exc:
+        print(f"bofr: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except (Cancelled, KeyboardInterrupt):
+        print("bofr: cancelled", file=sys.stderr)
+        return EXIT_CANCELLED
+    except BofrError as exc:
+        print(f"bofr: failed: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except MemoryError:
+        print("bofr: failed: out of memory; try a smaller --max-scan-triangles", file=sys.stderr)
+        return EXIT_FAILURE
+    except OSError as exc:
+        print(f"bofr: failed: {exc.strerror or exc} ({exc.filename or ''})", file=sys.stderr)
+        return EXIT_FAILURE
+    except Exception as exc:  # a bug: say so in one line, keep the details for a report
+        import traceback
+
+        log = Path.home() / ".bofr-crash.log"
+        try:
+            log.write_text(traceback.format_exc())
+            where = f"; details in {log}"
+        except OSError:
+            where = ""
+        print(f"bofr: internal error ({type(exc).__name__}: {exc}){where}. Please report it.", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

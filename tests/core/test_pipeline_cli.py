@@ -1,0 +1,118 @@
+"""The CLI and the pipeline end to end, on the bundled demo case (small budgets)."""
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bofr_core.cli import main
+from bofr_core.io import read_mesh
+from bofr_core.pipeline import InspectionSettings, load_inspection, run_inspection
+
+ROOT = Path(__file__).resolve().parents[2]
+CAD = ROOT / "resources" / "demo" / "cad.ply"
+SCAN = ROOT / "resources" / "demo" / "scan.ply"
+
+
+def test_register_writes_same_mesh_and_json(tmp_path, capsys):
+    out, js = tmp_path / "reg.ply", tmp_path / "reg.json"
+    rc = main(["register", str(CAD), str(SCAN), "-o", str(out), "--json", str(js), "--max-iter", "5", "--tol", "0",
+               "--quiet"])
+    assert rc == 0
+    scan, _ = read_mesh(SCAN)
+    reg, _ = read_mesh(out)
+    assert reg.n_vertices == scan.n_vertices
+    np.testing.assert_array_equal(reg.faces, scan.faces)
+    d = json.loads(js.read_text())
+    assert d["units"] == "mm" and d["iterations"] == 5
+    for k in ("hausdorff", "strain", "stretch", "qos", "alignment", "timing"):
+        assert k in d
+    assert np.asarray(d["alignment"]["transform"]).shape == (4, 4)
+    assert capsys.readouterr().err == ""  # --quiet
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["register", "nope.ply", str(SCAN), "-o", "x.ply"], "nope.ply"),
+        (["register", str(CAD), str(SCAN), "-o", "x.obj"], ".ply or .stl"),
+        (["inspect", str(CAD), str(SCAN), "-o", "d", "--w", "1.5"], "--w"),
+        (["inspect", str(CAD), str(SCAN), "-o", "d", "--bounds", "lam=3"], "NAME=LOW:HIGH"),
+        (["inspect", str(CAD), str(SCAN), "-o", "d", "--method", "bofr2", "--bounds", "gamma=1:2"], "gamma"),
+    ],
+)
+def test_bad_input_exits_2_with_a_message(tmp_path, monkeypatch, capsys, args, needle):
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("bofr: error:") and needle in err
+    assert "Traceback" not in err
+
+
+def test_refuses_to_overwrite_an_input(tmp_path, capsys):
+    scan_copy = tmp_path / "scan.ply"
+    shutil.copy(SCAN, scan_copy)
+    before = scan_copy.read_bytes()
+    assert main(["register", str(CAD), str(scan_copy), "-o", str(scan_copy), "--max-iter", "1", "--quiet"]) == 2
+    assert scan_copy.read_bytes() == before
+
+
+@pytest.fixture(scope="module")
+def inspected(tmp_path_factory):
+    out = tmp_path_factory.mktemp("inspect")
+    rc = main(["inspect", str(CAD), str(SCAN), "-o", str(out), "--method", "bofr2", "--evals", "4", "--quiet"])
+    assert rc == 0
+    return out
+
+
+def test_inspect_writes_every_file(inspected):
+    d = json.loads((inspected / "result.json").read_text())
+    assert d["format"] == "bofr-inspect-result" and d["units"] == "mm"
+    for k in ("version", "inputs", "settings", "warnings", "alignment", "evaluations", "pareto", "selected",
+              "timing", "holes", "contours", "defect_regions"):
+        assert k in d, k
+    assert len(d["inputs"]["scan"]["sha256"]) == 64
+    assert len(d["evaluations"]) == 4
+    for e in d["evaluations"]:
+        for k in ("lam", "beta", "hausdorff", "strain", "stretch", "qos", "iterations", "seconds", "ok"):
+            assert k in e
+    assert d["selected"] in d["pareto"]
+    assert d["timing"]["total_s"] > 0
+    scan, _ = read_mesh(SCAN)
+    reg, _ = read_mesh(inspected / "registered.ply")
+    np.testing.assert_array_equal(reg.faces, scan.faces)
+    assert set(reg.point_data) >= {"deviation", "strain"}
+    assert len(d["holes"]) == 3
+
+
+def test_inspect_is_deterministic(inspected, tmp_path):
+    rc = main(["inspect", str(CAD), str(SCAN), "-o", str(tmp_path), "--method", "bofr2", "--evals", "4", "--quiet"])
+    assert rc == 0
+    a = json.loads((inspected / "result.json").read_text())
+    b = json.loads((tmp_path / "result.json").read_text())
+    strip = lambda evs: [{k: v for k, v in e.items() if k != "seconds"} for e in evs]  # noqa: E731
+    assert strip(a["evaluations"]) == strip(b["evaluations"])
+    assert a["pareto"] == b["pareto"] and a["selected"] == b["selected"]
+
+
+def test_saved_inspection_reopens_without_search(inspected, monkeypatch):
+    import bofr_core.search as search
+
+    monkeypatch.setattr(search, "run_search", lambda *a, **k: pytest.fail("the search ran again"))
+    insp = load_inspection(inspected)
+    d = json.loads((inspected / "result.json").read_text())
+    assert insp.selected == d["selected"]
+    reg, _ = read_mesh(inspected / "registered.ply")
+    np.testing.assert_allclose(insp.registered.vertices, reg.vertices, atol=1e-12)
+    np.testing.assert_allclose(insp.defects.deviation, reg.point_data["deviation"], atol=1e-12)
+
+
+def test_cancel_before_any_evaluation_raises():
+    from bofr_core.errors import Cancelled
+    from bofr_core.progress import CancelToken
+
+    tok = CancelToken()
+    tok.cancel()
+    with pytest.raises(Cancelled):
+        run_inspection(CAD, SCAN, InspectionSettings(method="bofr2", evals=2), cancel=tok)
