@@ -67,6 +67,8 @@ DEFAULT_TOLERANCE_MM = 1.0
 OVERHANG_RATIO = 0.1
 """An off-edge overhang must exceed this fraction of the vertex's normal offset."""
 
+STRAIGHT_ANGLE_DEG = 2.0
+"""Contour vertices turning less than this (degrees) lie on straight edges."""
 DEFAULT_CORNER_ANGLE_DEG = 30.0
 """Turning angle above which a CAD contour vertex is a corner (zone break), degrees."""
 
@@ -885,6 +887,9 @@ class ZoneResult:
         CAD contour length of the zone, mm.
     start, end : ndarray, shape (3,)
         First and last point of the zone along the contour.
+    shape : str
+        ``"line"`` or ``"arc"`` for automatic zones (see :func:`contour_breaks`),
+        ``""`` for user zones.
     """
 
     name: str
@@ -900,6 +905,7 @@ class ZoneResult:
     length: float
     start: np.ndarray
     end: np.ndarray
+    shape: str = ""
 
 
 @dataclass
@@ -951,6 +957,38 @@ def contour_corners(points: np.ndarray, angle_deg: float = DEFAULT_CORNER_ANGLE_
     t_in = np.roll(t_out, 1, axis=0)
     cosang = np.clip(np.einsum("ij,ij->i", t_in, t_out), -1.0, 1.0)
     return np.nonzero(np.degrees(np.arccos(cosang)) > angle_deg)[0].astype(np.int64)
+
+
+def contour_breaks(points: np.ndarray, corner_angle: float = DEFAULT_CORNER_ANGLE_DEG,
+                   straight_angle: float = STRAIGHT_ANGLE_DEG) -> tuple[np.ndarray, np.ndarray]:
+    """Where a closed contour splits into edges: corners and line/arc changes.
+
+    A segment is *curved* when both of its end vertices turn by more than
+    ``straight_angle``; an edge is a maximal run of segments of one kind
+    between corners. So a rectangle with filleted corners gives four lines and
+    four arcs, as an inspector would name its features.
+
+    Parameters
+    ----------
+    points : ndarray, shape (s, 3)
+        Closed polyline (CAD outer contour, in order).
+
+    Returns
+    -------
+    breaks : ndarray of int64
+        Segment indices where a new edge starts, ascending.
+    curved : ndarray of bool, shape (s,)
+        Whether each segment ``i`` (points ``i`` -> ``i + 1``) is on an arc.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    t_out = _unit(np.roll(p, -1, axis=0) - p)
+    t_in = np.roll(t_out, 1, axis=0)
+    turn = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", t_in, t_out), -1.0, 1.0)))
+    bends = turn > straight_angle
+    curved = bends & np.roll(bends, -1)
+    change = curved != np.roll(curved, 1)
+    corner = turn > corner_angle
+    return np.nonzero(change | corner)[0].astype(np.int64), curved
 
 
 def _nearest_segments(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1133,17 +1171,20 @@ def measure_contour(
             dev[curved] = np.sign(k) * (r_p - rho)
 
     results: list[ZoneResult] = []
-    if len(corners) <= 1:
-        start = int(corners[0]) if len(corners) else 0
-        groups = [("contour" if len(corners) == 0 else "E1", np.roll(np.arange(s_count), -start))]
+    breaks, seg_curved = contour_breaks(a, corner_angle)
+    if len(breaks) <= 1:
+        start = int(breaks[0]) if len(breaks) else 0
+        groups = [("contour" if len(breaks) == 0 else "E1", np.roll(np.arange(s_count), -start))]
     else:
         groups = []
-        for zi in range(len(corners)):
-            c0, c1 = int(corners[zi]), int(corners[(zi + 1) % len(corners)])
+        for zi in range(len(breaks)):
+            c0, c1 = int(breaks[zi]), int(breaks[(zi + 1) % len(breaks)])
             segs = np.arange(c0, c1) if c1 > c0 else np.r_[np.arange(c0, s_count), np.arange(0, c1)]
             groups.append((f"E{zi + 1}", segs))
     for name, segs in groups:
-        results.append(_zone_stats(name, "auto", segs.astype(np.int64), seg, dev, r_loop, seg_len, a, b, tolerance))
+        zr = _zone_stats(name, "auto", segs.astype(np.int64), seg, dev, r_loop, seg_len, a, b, tolerance)
+        zr.shape = "arc" if seg_curved[int(segs[0])] else "line"
+        results.append(zr)
 
     if zones:
         arc = np.r_[0.0, np.cumsum(seg_len)]
@@ -1298,6 +1339,7 @@ class DefectReport:
             {
                 "name": z.name,
                 "kind": z.kind,
+                "shape": z.shape,
                 "n_points": int(z.n_points),
                 "median": _f(z.median),
                 "mean": _f(z.mean),
@@ -1364,7 +1406,7 @@ class DefectReport:
             for z in self.contours:
                 med = z.median
                 lines.append(
-                    f"  {z.name} ({z.kind}, {z.length:.1f} mm, {z.n_points} pts): median {_mm(med)} mm"
+                    f"  {z.name} ({z.shape or z.kind}, {z.length:.1f} mm, {z.n_points} pts): median {_mm(med)} mm"
                     + (f" ({1000 * med:.0f} µm)" if math.isfinite(med) else "")
                     + f", mean {_mm(z.mean)}, min {_mm(z.min)}, max {_mm(z.max)}  {'PASS' if z.passed else 'FAIL'}"
                 )

@@ -507,3 +507,27 @@ def test_mae_sae_hand_values():
     assert mae_rating(0.15) == "acceptable" and mae_rating(0.31) == "unusable"
     with pytest.raises(ValueError):
         mae([1.0, 2.0], [1.0], 1.0)
+
+
+def test_contour_breaks_split_lines_and_fillets():
+    from bofr_core.defects import contour_breaks
+
+    # A 100 x 60 rectangle with 10 mm fillets, walked counter-clockwise.
+    pts = []
+    r = 10.0
+    corners = [(100 - r, r, -90), (100 - r, 60 - r, 0), (r, 60 - r, 90), (r, r, 180)]
+    for cx, cy, a0 in corners:
+        for t in np.linspace(a0, a0 + 90, 7):
+            pts.append((cx + r * np.cos(np.radians(t)), cy + r * np.sin(np.radians(t)), 0.0))
+        # straight run to the next fillet
+    pts = np.array(pts)
+    dense = []
+    for i in range(len(pts)):
+        a, b = pts[i], pts[(i + 1) % len(pts)]
+        n = max(1, int(np.linalg.norm(b - a) // 5))
+        dense += [a + (b - a) * k / n for k in range(n)]
+    breaks, curved = contour_breaks(np.array(dense))
+    assert len(breaks) == 8
+    kinds = [bool(curved[b]) for b in breaks]
+    assert kinds.count(True) == 4 and kinds.count(False) == 4
+    assert all(kinds[i] != kinds[(i + 1) % 8] for i in range(8))
