@@ -148,11 +148,29 @@ def _settings_from(args: argparse.Namespace):
         except ValueError:
             raise InputError(f"--bounds {spec!r}: write NAME=LOW:HIGH, e.g. lam=0.1:100") from None
         bounds[name.strip()] = (lo, hi)
+    zones = _read_zones(Path(args.zones)) if getattr(args, "zones", None) else []
     return InspectionSettings(
-        method=args.method, evals=args.evals, tolerance=args.tolerance, noise=args.noise, w=args.w,
+        zones=zones, method=args.method, evals=args.evals, tolerance=args.tolerance, noise=args.noise, w=args.w,
         seed=args.seed, align=not args.no_align, select=args.select, max_scan_triangles=args.max_scan_triangles,
         workers=args.workers, elastic_limit=args.elastic_limit, bounds=bounds,
     )
+
+
+def _read_zones(path: Path) -> list[dict]:
+    """User contour zones from a JSON file: a list of {"name", "polyline" | "arc_interval" | "vertex_ids"}."""
+    import json
+
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"--zones {path}: no such file") from None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"--zones {path}: not valid JSON ({exc})") from None
+    zones = doc.get("zones") if isinstance(doc, dict) else doc
+    if not isinstance(zones, list) or not all(isinstance(z, dict) and "name" in z for z in zones):
+        raise InputError(f"--zones {path}: expected a list of zones, each with a name and one of polyline "
+                         '(mm), arc_interval (mm) or vertex_ids, e.g. [{"name": "A", "polyline": [[0, 0, 0], [50, 0, 0]]}]')
+    return zones
 
 
 def cmd_inspect(args: argparse.Namespace, cad: Optional[Path] = None, scan: Optional[Path] = None) -> int:
@@ -211,6 +229,8 @@ def summary(insp) -> str:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     cad, scan = DEMO_DIR / "cad.ply", DEMO_DIR / "scan.ply"
+    if args.zones is None and (DEMO_DIR / "zones.json").exists():
+        args.zones = str(DEMO_DIR / "zones.json")  # the demo part's named contour zones A-D
     if not cad.exists() or not scan.exists():
         raise InputError(f"the demo case is missing from {DEMO_DIR}: run resources/demo/make_demo.py or reinstall")
     return cmd_inspect(args, cad, scan)
@@ -252,6 +272,8 @@ def _add_inspect_options(p: argparse.ArgumentParser) -> None:
                    help="members needing strain beyond yield/E (Al 7050) are infeasible")
     p.add_argument("--bounds", action="append", metavar="NAME=LOW:HIGH",
                    help="search bounds of one parameter, e.g. lam=0.1:100 (repeatable)")
+    p.add_argument("--zones", metavar="FILE.json",
+                   help="named contour zones to measure (JSON list of {name, polyline | arc_interval | vertex_ids})")
     p.add_argument("--report", action="store_true", help="also write report.pdf, report.html and deviations.csv")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
 

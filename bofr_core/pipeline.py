@@ -77,6 +77,10 @@ class InspectionSettings:
         Optional search bounds per parameter name, ``{"lam": (lo, hi)}``.
     alpha : float
         Significance level of the generalised ESD (Grubbs) outlier test.
+    zones : list of dict
+        User contour zones, each ``{"name": ..., "polyline": [[x, y, z], ...]}``
+        (or ``"arc_interval": [s0, s1]`` mm, or ``"vertex_ids"`` of the CAD);
+        measured in addition to the automatic edge zones.
     """
 
     method: str = DEFAULT_METHOD
@@ -94,6 +98,7 @@ class InspectionSettings:
     youngs_modulus_mpa: float = 71_700.0
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
     alpha: float = 0.05
+    zones: list[dict[str, Any]] = field(default_factory=list)
 
     def validate(self) -> None:
         """Raise InputError naming the first unusable setting."""
@@ -115,6 +120,10 @@ class InspectionSettings:
             raise InputError(f"alpha (ESD significance) must be in (0, 0.5), got {self.alpha}")
         if self.yield_strength_mpa <= 0 or self.youngs_modulus_mpa <= 0:
             raise InputError("yield strength and Young's modulus must be positive (MPa)")
+        for z in self.zones:
+            if not isinstance(z, dict) or not isinstance(z.get("name"), str):
+                raise InputError(f"contour zone {z!r}: each zone needs a name and one of polyline, "
+                                 "arc_interval or vertex_ids")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready settings."""
@@ -414,7 +423,7 @@ def show_member(
     registered = insp.scan.copy(vertices=full, name=f"{insp.scan.name} (registered)")
     defects = identify_defects(
         registered, insp.cad, cad_query=cad_query, tolerance=insp.settings.tolerance,
-        alpha=insp.settings.alpha, vertex_strain=crit.vertex_strain,
+        alpha=insp.settings.alpha, vertex_strain=crit.vertex_strain, zones=insp.settings.zones or None,
     )
     insp.search.selected = index
     insp.registered = registered

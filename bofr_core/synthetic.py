@@ -1109,9 +1109,11 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
     paths = {k: d / f"{k}.ply" for k in ("cad", "scan", "manufactured")}
     paths["truth"] = d / "truth.json"
     paths["arrays"] = d / "truth.npz"
+    paths["zones"] = d / "zones.json"
     note = f"BOFR synthetic case {case.name} (seed {case.info.get('seed')})"
     write_mesh(paths["cad"], case.cad, {}, comment=f"{note}: nominal CAD")
-    write_mesh(paths["scan"], case.scan, {"kda": case.kda}, comment=f"{note}: free-state scan")
+    # The scan carries no ground truth: it must look like a scanner's output.
+    write_mesh(paths["scan"], case.scan, {}, comment=f"{note}: free-state scan")
     write_mesh(paths["manufactured"], case.manufactured, {"kda": case.kda},
                comment=f"{note}: true registration of the scan vertices (CAD frame)")
     truth = dict(
@@ -1122,12 +1124,27 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
                  for df in case.defects],
         kda=case.kda, defect_vertex_ids=case.defect_vertex_ids)
     atomic_write_text(paths["truth"], json.dumps(_jsonable(truth), indent=1) + "\n")
+    atomic_write_text(paths["zones"], json.dumps(_jsonable(contour_zones(case))) + "\n")
     buf = _io.BytesIO()
     np.savez_compressed(buf, kda=case.kda, noise=case.noise, manufactured_normals=case.manufactured_normals,
                         scan_normals=case.scan_normals, pose=case.pose,
                         **{f"ids/{k}": v for k, v in case.defect_vertex_ids.items()})
     atomic_write_bytes(paths["arrays"], buf.getvalue())
     return paths
+
+
+def contour_zones(case: "Case") -> dict:
+    """The case's named contour zones, as ``bofr inspect --zones`` reads them.
+
+    One zone per contour defect (zero amplitudes included), on the CAD's
+    nominal contour polyline of the fully offset stretch. Units mm.
+    """
+    zones = [
+        {"name": d.zone if d.zone.startswith("contour") else f"contour-{d.zone}",
+         "polyline": np.asarray(d.params["polyline"], dtype=np.float64).tolist()}
+        for d in case.defects if d.kind == "contour"
+    ]
+    return {"units": "mm", "zones": zones}
 
 
 def load_truth(directory: PathLike) -> dict:

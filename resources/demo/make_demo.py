@@ -22,7 +22,7 @@ from bofr_core.synthetic import make_case, write_case  # noqa: E402
 def main() -> None:
     case = make_case("A1", seed=0)
     paths = write_case(case, HERE / "_tmp")
-    keep = {"cad": "cad.ply", "scan": "scan.ply", "truth": "truth.json"}
+    keep = {"cad": "cad.ply", "scan": "scan.ply", "truth": "truth.json", "zones": "zones.json"}
     for key, name in keep.items():
         src = paths.get(key)
         if src is None:

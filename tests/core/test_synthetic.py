@@ -301,9 +301,13 @@ def test_write_case_round_trip(tmp_path):
     assert np.asarray(z0["params"]["polyline"]).shape[1] == 3
     scan, _ = read_mesh(paths["scan"])
     assert np.array_equal(scan.vertices, c.scan.vertices) and np.array_equal(scan.faces, c.scan.faces)
-    assert np.array_equal(scan.point_data["kda"], c.kda)
+    assert "kda" not in scan.point_data  # a scan must not carry its own ground truth
     man, _ = read_mesh(paths["manufactured"])
     assert np.array_equal(man.vertices, c.manufactured.vertices)
+    assert np.array_equal(man.point_data["kda"], c.kda)
+    zones = json.loads(paths["zones"].read_text())
+    assert zones["units"] == "mm"
+    assert len(zones["zones"]) == sum(d.kind == "contour" for d in c.defects)
 
 
 # ---------------------------------------------------------------- over-sampling
