@@ -1,0 +1,134 @@
+"""BOFR Inspect report renderer
+=============================
+
+The inspection report, kept out of :mod:`bofr_core` (which never imports
+matplotlib or pyvista's plotting): ``report.pdf`` (reportlab),
+``report.html`` (self-contained) and ``deviations.csv`` from a finished
+:class:`bofr_core.pipeline.Inspection`. Needs the ``report`` extra
+(``pip install -e '.[report]'``: reportlab, matplotlib) and pyvista, which
+renders offscreen (EGL/OSMesa without a display).
+
+Modules
+-------
+:mod:`bofr_report.tables`
+    What the report says: verdict, tables, captions (pure data).
+:mod:`bofr_report.render`
+    The images (pyvista offscreen, matplotlib Agg).
+:mod:`bofr_report.pdf`, :mod:`bofr_report.html`, :mod:`bofr_report.deviations`
+    The three files.
+
+Example
+-------
+>>> from bofr_core.pipeline import run_inspection, write_outputs
+>>> from bofr_report import write_report
+>>> insp = run_inspection("cad.ply", "scan.ply")          # doctest: +SKIP
+>>> write_report(insp, "out", operator="J. Doe")          # doctest: +SKIP
+{'report_pdf': PosixPath('out/report.pdf'), 'report_html': ..., 'deviations_csv': ...}
+"""
+from __future__ import annotations
+
+import importlib.util
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+from bofr_core.errors import InputError
+
+REQUIRES = {"reportlab": "reportlab", "matplotlib": "matplotlib", "PIL": "pillow", "pyvista": "pyvista"}
+"""Import name -> distribution of every package the renderer needs."""
+
+# Fail at import, with the fix, rather than half-way through a report (the
+# heavy modules themselves are imported lazily, when a report is written).
+_missing = [dist for mod, dist in REQUIRES.items() if importlib.util.find_spec(mod) is None]
+if _missing:
+    raise ImportError(
+        f"the report renderer needs {', '.join(_missing)}: install the report extra: pip install -e '.[report]'",
+        name=next(mod for mod, dist in REQUIRES.items() if dist == _missing[0]),
+    )
+
+REPORT_FILES = {"report_pdf": "report.pdf", "report_html": "report.html", "deviations_csv": "deviations.csv"}
+"""Key returned by :func:`write_report` -> file name in the output directory."""
+
+
+def write_report(
+    inspection: Any,
+    outdir: Path | str,
+    *,
+    operator: str = "",
+    part_name: Optional[str] = None,
+    timings: Optional[dict[str, float]] = None,
+) -> dict[str, Path]:
+    """Write ``report.pdf``, ``report.html`` and ``deviations.csv`` atomically.
+
+    Parameters
+    ----------
+    inspection : bofr_core.pipeline.Inspection
+        A finished inspection (a member selected, criteria and defects set).
+    outdir : path
+        Output directory (created if missing).
+    operator : str
+        Operator name for the header; the sign-off line stays blank when empty.
+    part_name : str, optional
+        Part name for the header; default the CAD file's stem.
+    timings : dict, optional
+        Receives the seconds spent per part: ``data_s``, ``images_3d_s``,
+        ``images_plots_s``, ``pdf_s``, ``html_s``, ``csv_s``, ``write_s``,
+        ``total_s``.
+
+    Returns
+    -------
+    dict
+        ``report_pdf``, ``report_html``, ``deviations_csv`` -> path written.
+
+    Raises
+    ------
+    InputError
+        The output directory is a file, or a report file would overwrite an
+        input mesh, or a file cannot be written.
+    """
+    from bofr_core.io import atomic_write_bytes, atomic_write_text
+
+    from .deviations import deviations_csv
+    from .html import build_html
+    from .pdf import build_pdf
+    from .render import render_images
+    from .tables import report_data
+
+    t_all = time.perf_counter()
+    tm: dict[str, float] = {}
+    out = Path(outdir)
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output directory {out} exists and is not a directory: choose another")
+    paths = {k: out / name for k, name in REPORT_FILES.items()}
+    protected = {Path(i.path).resolve() for i in (inspection.cad_info, inspection.scan_info) if i.path}
+    for p in paths.values():
+        if p.resolve() in protected:
+            raise InputError(f"refusing to overwrite the input file {p}: choose another output directory")
+
+    t0 = time.perf_counter()
+    data = report_data(inspection, operator=operator, part_name=part_name)
+    tm["data_s"] = time.perf_counter() - t0
+    images = render_images(inspection, n_region_labels=data.n_region_labels, timings=tm)
+    t0 = time.perf_counter()
+    pdf = build_pdf(data, images)
+    tm["pdf_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    html = build_html(data, images)
+    tm["html_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    csv = deviations_csv(inspection)
+    tm["csv_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(paths["deviations_csv"], csv)
+    atomic_write_text(paths["report_html"], html)
+    atomic_write_bytes(paths["report_pdf"], pdf)
+    tm["write_s"] = time.perf_counter() - t0
+    tm["total_s"] = time.perf_counter() - t_all
+    if timings is not None:
+        timings.update(tm)
+    return paths
+
+
+__all__ = ["write_report", "REPORT_FILES"]

@@ -1,0 +1,493 @@
+"""Report images
+=============
+
+The report's pictures as PNG bytes: the signed deviation map (top and
+isometric views, tolerance-banded diverging scale), the strain map and the
+defect regions with callouts are rendered offscreen with pyvista (one reused
+``Plotter(off_screen=True)``; with no X display VTK renders through EGL, or
+OSMesa); the Pareto front and the deviation histogram are drawn with
+matplotlib's Agg canvas (``matplotlib.figure.Figure``, never ``pyplot``, so a
+GUI's pyplot backend is not touched).
+
+The deviation scale
+-------------------
+As CAI tools show it: eight bands of width ``tol / 4`` over ``[-tol, +tol]``,
+green inside the tolerance zone ``+-tol / 2`` (a darker green in its central
+half), light blue then blue below it, yellow then orange above it, navy below
+``-tol`` and red above ``+tol``. The scan's outer edge is drawn as a thick line
+coloured by the in-plane contour deviation on the same scale, the CAD contour
+as a thin black line.
+"""
+from __future__ import annotations
+
+import ctypes.util
+import io
+import math
+import os
+from contextlib import contextmanager
+from typing import Any, Iterator, Optional
+
+import numpy as np
+
+IMAGE_KEYS = ("deviation_top", "deviation_iso", "histogram", "strain", "defects", "pareto")
+"""Every image :func:`render_images` returns, in report order."""
+
+BAND_COLORS = (
+    "#1f4fd1",  # [-tol, -3/4 tol]
+    "#45b4ef",  # [-3/4, -1/2]
+    "#52c28c",  # [-1/2, -1/4]  in tolerance (negative side)
+    "#2b9e3e",  # [-1/4, 0]     in tolerance
+    "#2b9e3e",  # [0, 1/4]      in tolerance
+    "#9acd32",  # [1/4, 1/2]    in tolerance (positive side)
+    "#ffd21f",  # [1/2, 3/4]
+    "#ff8c1a",  # [3/4, 1]
+)
+BELOW_COLOR = "#141f6e"
+ABOVE_COLOR = "#d62728"
+REGION_IN_COLOR = "#ffa726"
+REGION_OUT_COLOR = "#d62728"
+SURFACE_GREY = "#d9d9d9"
+PASS_COLOR = "#1b6e2c"
+FAIL_COLOR = "#d62728"
+
+WINDOW_3D = (1500, 1000)
+"""Pixel size of the 3D images (about 210 dpi across an A4 text width)."""
+
+
+# =========================================================================== colours
+def band_color(values: np.ndarray, tolerance: float) -> list[str]:
+    """Colour of the deviation band of each value (same scale as the 3D maps).
+
+    Parameters
+    ----------
+    values : ndarray, shape (k,)
+        Signed deviations, mm.
+    tolerance : float
+        Profile tolerance range, mm.
+
+    Returns
+    -------
+    list of str
+        Hex colours.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    idx = np.floor((v + tolerance) / (tolerance / 4.0)).astype(np.int64)
+    out = []
+    for i in idx:
+        out.append(BELOW_COLOR if i < 0 else ABOVE_COLOR if i >= len(BAND_COLORS) else BAND_COLORS[i])
+    return out
+
+
+def deviation_cmap() -> Any:
+    """The banded diverging colormap (matplotlib ``ListedColormap``, 8 colours)."""
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(list(BAND_COLORS), name="bofr_deviation").with_extremes(under=BELOW_COLOR,
+                                                                                   over=ABOVE_COLOR)
+
+
+def crop_white(rgb: np.ndarray, pad: int = 12) -> np.ndarray:
+    """The image cropped to its non-white content plus ``pad`` pixels."""
+    a = np.asarray(rgb)
+    ink = np.any(a < 245, axis=2)
+    rows, cols = np.nonzero(ink.any(axis=1))[0], np.nonzero(ink.any(axis=0))[0]
+    if rows.size == 0:
+        return a
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, a.shape[0])
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, a.shape[1])
+    return a[r0:r1, c0:c1]
+
+
+def _png(rgb: np.ndarray, crop: bool = True) -> bytes:
+    """PNG bytes of an (h, w, 3) uint8 image (cropped to its content)."""
+    from PIL import Image
+
+    img = crop_white(rgb) if crop else rgb
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(img)).save(buf, format="PNG", compress_level=6)
+    return buf.getvalue()
+
+
+# =========================================================================== offscreen pyvista
+def _no_display() -> bool:
+    return not os.environ.get("DISPLAY") and not os.environ.get("WAYLAND_DISPLAY")
+
+
+@contextmanager
+def _headless_gl() -> Iterator[None]:
+    """Prefer EGL (else OSMesa) while the render window is created when there is
+    no display: VTK would otherwise try X first and log a warning."""
+    key = "VTK_DEFAULT_OPENGL_WINDOW"
+    if not _no_display() or os.environ.get(key):
+        yield
+        return
+    choice = ("vtkEGLRenderWindow" if ctypes.util.find_library("EGL")
+              else "vtkOSOpenGLRenderWindow" if ctypes.util.find_library("OSMesa") else None)
+    if choice is None:
+        yield
+        return
+    os.environ[key] = choice
+    try:
+        yield
+    finally:
+        os.environ.pop(key, None)
+
+
+def _polydata(vertices: np.ndarray, faces: np.ndarray) -> Any:
+    import pyvista as pv
+
+    return pv.PolyData.from_regular_faces(np.asarray(vertices, dtype=np.float64), np.asarray(faces, np.int64))
+
+
+def _top_axis(cad_vertices: np.ndarray) -> int:
+    """The coordinate axis of the CAD's smallest extent: the 'top' view looks along it."""
+    ext = np.ptp(cad_vertices, axis=0)
+    return int(np.argmin(ext))
+
+
+def _set_top_view(pl: Any, axis: int, bounds_points: np.ndarray, bar_fraction: float = 0.2) -> None:
+    """Parallel top view along ``axis`` fitting ``bounds_points`` in the part of
+    the window left of the scalar bar (``bar_fraction`` of the width)."""
+    # Look down the thin axis from its positive side, with a conventional "up".
+    if axis == 2:
+        pl.view_xy()
+    elif axis == 1:
+        pl.view_xz(negative=True)
+    else:
+        pl.view_yz()
+    pl.enable_parallel_projection()
+    pl.reset_camera()
+    cam = pl.camera
+    d = np.asarray(cam.direction, dtype=np.float64)
+    up = np.asarray(cam.up, dtype=np.float64)
+    right = np.cross(d, up)
+    p = np.asarray(bounds_points, dtype=np.float64)
+    pu, pr = p @ up, p @ right
+    w, h = float(np.ptp(pr)), float(np.ptp(pu))
+    win_w, win_h = pl.window_size
+    aspect = win_w / win_h
+    usable = 1.0 - bar_fraction
+    scale = 1.06 * max(0.5 * h, 0.5 * w / (aspect * usable), 1e-9)
+    center = p.mean(axis=0) - (p @ right).mean() * right - (p @ up).mean() * up  # the along-view part
+    c = center + 0.5 * (pr.min() + pr.max()) * right + 0.5 * (pu.min() + pu.max()) * up
+    # Shift the part left so the scalar bar has the right-hand strip.
+    c = c + right * (scale * aspect * bar_fraction)
+    dist = float(np.linalg.norm(np.asarray(cam.position) - np.asarray(cam.focal_point)))
+    cam.focal_point = tuple(c)
+    cam.position = tuple(c - d * dist)
+    cam.parallel_scale = scale
+
+
+def _set_iso_view(pl: Any, axis: int) -> None:
+    pl.disable_parallel_projection()
+    up = np.zeros(3)
+    up[axis] = 1.0
+    d = np.ones(3)
+    pl.view_vector(d, viewup=up)
+    pl.reset_camera()
+    pl.camera.zoom(1.25)
+
+
+def _scalar_bar(title: str, fmt: str, n_labels: int, scale: float = 1.0) -> dict[str, Any]:
+    """Vertical scalar bar on the right; ``scale`` enlarges the text for
+    images printed at half width."""
+    return dict(
+        title=title, vertical=True, n_labels=n_labels, fmt=fmt, position_x=0.85 - 0.05 * (scale - 1.0),
+        position_y=0.08, height=0.84, width=0.05, color="black", title_font_size=int(34 * scale),
+        label_font_size=int(28 * scale), font_family="arial", bold=False,
+    )
+
+
+def _label(pl: Any, pts: np.ndarray, texts: list[str], color: str, font: int = 30) -> None:
+    """Callouts: ``color`` text on a white box (readable on every band colour)."""
+    if len(texts) == 0:
+        return
+    pl.add_point_labels(
+        np.asarray(pts, dtype=np.float64).reshape(-1, 3), texts, font_size=font, text_color=color,
+        shape_color="white", shape="rounded_rect", shape_opacity=0.88, point_color="black", point_size=8,
+        render_points_as_spheres=True, always_visible=True, margin=4, bold=True,
+    )
+
+
+def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D) -> dict[str, bytes]:
+    """The four 3D images of an inspection (PNG bytes), through one offscreen Plotter.
+
+    Parameters
+    ----------
+    insp : bofr_core.pipeline.Inspection
+    n_region_labels : int
+        Callouts for at most this many defect regions (the largest |peak|).
+    window_size : (int, int)
+        Pixels (width, height).
+
+    Returns
+    -------
+    dict
+        ``deviation_top``, ``deviation_iso``, ``strain``, ``defects`` -> PNG bytes.
+    """
+    import pyvista as pv
+
+    df = insp.defects
+    tol = float(insp.settings.tolerance)
+    reg = insp.registered
+    cad = insp.cad
+    dev = np.asarray(df.deviation, dtype=np.float64)
+    surf = _polydata(reg.vertices, reg.faces)
+    surf.point_data["deviation"] = dev
+    surf.point_data["strain"] = np.asarray(insp.criteria.vertex_strain, dtype=np.float64)
+    cad_poly = _polydata(cad.vertices, cad.faces)
+    outline = cad_poly.extract_feature_edges(boundary_edges=True, feature_edges=False, manifold_edges=False,
+                                             non_manifold_edges=False)
+    edge = None
+    cv = np.asarray(df.contour_vertices, dtype=np.int64)
+    if cv.size >= 2:
+        pts = reg.vertices[cv]
+        lines = np.r_[len(cv) + 1, np.arange(len(cv)), 0]
+        edge = pv.PolyData(pts, lines=lines)
+        edge.point_data["contour_deviation"] = np.asarray(df.contour_deviation, dtype=np.float64)
+    axis = _top_axis(cad.vertices)
+    fit_pts = np.vstack([reg.vertices, cad.vertices])
+    # Lift the edge lines a hair towards the viewer (both views look from the
+    # positive side of the thin axis) so the surface does not hide them.
+    lift = np.zeros(3)
+    lift[axis] = 1e-3 * float(np.linalg.norm(np.ptp(fit_pts, axis=0)))
+    if outline.n_points:
+        outline.points = outline.points + lift
+    if edge is not None:
+        edge.points = edge.points + lift
+    cmap = deviation_cmap()
+    common = dict(cmap=cmap, clim=(-tol, tol), n_colors=len(BAND_COLORS), below_color=BELOW_COLOR,
+                  above_color=ABOVE_COLOR, lighting=False)
+    out: dict[str, bytes] = {}
+    with _headless_gl():
+        # An explicit theme: the GUI may have changed pyvista's global one.
+        pl = pv.Plotter(off_screen=True, window_size=list(window_size), theme=pv.themes.DocumentTheme())
+    try:
+        pl.set_background("white")
+        # Anti-aliasing is left off: offscreen EGL/OSMesa builds replace FXAA by
+        # SSAA, which multiplies the render time several times.
+        pl.suppress_rendering = True  # render once per image, not after every add
+
+        def shot() -> bytes:
+            pl.suppress_rendering = False
+            try:
+                pl.render()
+                return _png(pl.screenshot(return_img=True))
+            finally:
+                pl.suppress_rendering = True
+
+        def base_deviation() -> None:
+            pl.add_mesh(surf, scalars="deviation", scalar_bar_args=_scalar_bar("Deviation (mm)", "%+.3f", 9),
+                        **common)
+            if edge is not None:
+                pl.add_mesh(edge, scalars="contour_deviation", line_width=7, show_scalar_bar=False, **common)
+            if outline.n_points:
+                pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
+
+        # deviation, top view, with hole and zone callouts
+        base_deviation()
+        holes = [h for h in df.holes]
+        for ok, color in ((True, PASS_COLOR), (False, FAIL_COLOR)):
+            sel = [h for h in holes if bool(h.passed) == ok]
+            _label(pl, np.array([h.nominal_center for h in sel]).reshape(-1, 3), [h.name for h in sel], color)
+        if len(df.contours) > 1:
+            for ok, color in ((True, PASS_COLOR), (False, FAIL_COLOR)):
+                sel = [z for z in df.contours if bool(z.passed) == ok and len(z.scan_vertices)]
+                pts = np.array([reg.vertices[z.scan_vertices[len(z.scan_vertices) // 2]] for z in sel]).reshape(-1, 3)
+                _label(pl, pts, [z.name for z in sel], color, font=26)
+        _set_top_view(pl, axis, fit_pts, bar_fraction=0.24)
+        out["deviation_top"] = shot()
+
+        # deviation, iso view
+        pl.clear()
+        base_deviation()
+        _set_iso_view(pl, axis)
+        out["deviation_iso"] = shot()
+
+        # strain
+        pl.clear()
+        strain = surf.point_data["strain"]
+        finite = strain[np.isfinite(strain)]
+        hi = float(np.percentile(finite, 99.5)) if finite.size else 1.0
+        if not hi > 0:
+            hi = float(finite.max()) if finite.size and finite.max() > 0 else 1e-6
+        pl.add_mesh(surf, scalars="strain", cmap="viridis", clim=(0.0, hi), above_color="#ff00ff", lighting=False,
+                    scalar_bar_args=_scalar_bar("Strain (-)", "%.1e", 6, scale=1.5))
+        if outline.n_points:
+            pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
+        _set_top_view(pl, axis, fit_pts, bar_fraction=0.27)
+        out["strain"] = shot()
+
+        # defect regions with callouts
+        pl.clear()
+        cls_v = np.zeros(reg.n_vertices, dtype=np.int64)
+        for r in df.regions:
+            out_tol = abs(float(r.peak_deviation)) > 0.5 * tol
+            cls_v[np.asarray(r.vertices, dtype=np.int64)] = 2 if out_tol else 1
+        # Cell classes (a face takes its highest vertex class): per-vertex
+        # categories would be interpolated into a wrong middle colour.
+        defects_mesh = surf.copy(deep=False)
+        defects_mesh.cell_data["region_class"] = cls_v[reg.faces].max(axis=1).astype(np.float64)
+        from matplotlib.colors import ListedColormap
+
+        pl.add_mesh(defects_mesh, scalars="region_class", cmap=ListedColormap([SURFACE_GREY, REGION_IN_COLOR,
+                    REGION_OUT_COLOR]), clim=(-0.5, 2.5), show_scalar_bar=False, lighting=False)
+        if outline.n_points:
+            pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
+        shown = sorted(df.regions, key=lambda r: -abs(float(r.peak_deviation)))[:n_region_labels]
+        for out_tol, color in ((True, REGION_OUT_COLOR), (False, "#c46a00")):
+            sel = [r for r in shown if (abs(float(r.peak_deviation)) > 0.5 * tol) == out_tol]
+            _label(pl, np.array([r.location for r in sel]).reshape(-1, 3),
+                   [f"R{r.id} {float(r.peak_deviation):+.3f} mm" for r in sel], color, font=28)
+        _set_top_view(pl, axis, fit_pts, bar_fraction=0.02)
+        out["defects"] = shot()
+    finally:
+        pl.close()
+    return out
+
+
+# =========================================================================== matplotlib
+def _figure(w: float, h: float) -> tuple[Any, Any]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(w, h), dpi=160)
+    FigureCanvasAgg(fig)
+    return fig, fig.add_subplot(1, 1, 1)
+
+
+def _fig_png(fig: Any) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=160, bbox_inches="tight", pad_inches=0.05,
+                metadata={"Software": None})
+    return buf.getvalue()
+
+
+def pareto_png(insp: Any) -> bytes:
+    """The search's objective space: every evaluation coloured by QoS, the
+    front as a line, the selected member ringed (PNG bytes)."""
+    from .tables import CRITERION_LABELS
+
+    sr = insp.search
+    ox, oy = sr.objectives
+    evs = sr.evaluations
+    fig, ax = _figure(6.4, 4.0)
+    ok = [e for e in evs if e.ok and e.feasible and math.isfinite(e.value(ox)) and math.isfinite(e.value(oy))]
+    infeasible = [e for e in evs if e.ok and not e.feasible]
+    n_failed = sum(1 for e in evs if not e.ok)
+    if ok:
+        x = np.array([e.value(ox) for e in ok])
+        y = np.array([e.value(oy) for e in ok])
+        q = np.array([e.qos for e in ok])
+        sc = ax.scatter(x, y, c=q, cmap="viridis", s=28, edgecolors="0.25", linewidths=0.4, zorder=3,
+                        label="evaluation")
+        cb = fig.colorbar(sc, ax=ax, pad=0.02)
+        cb.set_label("QoS (% of vertices beyond the noise)", fontsize=8)
+        cb.ax.tick_params(labelsize=7)
+    if infeasible:
+        ax.scatter([e.value(ox) for e in infeasible], [e.value(oy) for e in infeasible], marker="o",
+                   facecolors="none", edgecolors="0.55", s=28, zorder=2, label="infeasible (elastic limit)")
+    front = sorted((evs[i] for i in sr.pareto), key=lambda e: (e.value(ox), e.value(oy)))
+    if front:
+        ax.plot([e.value(ox) for e in front], [e.value(oy) for e in front], "-", color="#d62728", lw=1.4,
+                zorder=4, label=f"Pareto front ({len(front)})")
+    sel = evs[insp.selected]
+    if math.isfinite(sel.value(ox)) and math.isfinite(sel.value(oy)):
+        ax.scatter([sel.value(ox)], [sel.value(oy)], s=220, facecolors="none", edgecolors="black",
+                   linewidths=2.0, zorder=5, label=f"selected #{sel.index}")
+        ax.annotate(f"#{sel.index}", (sel.value(ox), sel.value(oy)), textcoords="offset points", xytext=(9, 7),
+                    fontsize=8, fontweight="bold")
+    for axis_name, values, setter in (
+        (ox, [e.value(ox) for e in ok], ax.set_xscale),
+        (oy, [e.value(oy) for e in ok], ax.set_yscale),
+    ):
+        v = np.asarray(values)
+        if v.size >= 2 and np.all(v > 0) and v.max() / v.min() > 30:
+            setter("log")
+    ax.set_xlabel(CRITERION_LABELS.get(ox, ox), fontsize=9)
+    ax.set_ylabel(CRITERION_LABELS.get(oy, oy), fontsize=9)
+    ax.tick_params(labelsize=7.5)
+    ax.grid(True, lw=0.4, alpha=0.5)
+    title = f"{len(evs)} evaluations"
+    if n_failed:
+        title += f" ({n_failed} failed, not shown)"
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7.5, loc="best", framealpha=0.9)
+    return _fig_png(fig)
+
+
+def histogram_png(insp: Any) -> bytes:
+    """Histogram of the signed surface deviation with the tolerance zone (PNG bytes)."""
+    dev = np.asarray(insp.defects.deviation, dtype=np.float64)
+    dev = dev[np.isfinite(dev)]
+    tol = float(insp.settings.tolerance)
+    half = 0.5 * tol
+    fig, ax = _figure(6.4, 4.0)
+    lines_shown = True
+    if dev.size:
+        lo, hi = float(dev.min()), float(dev.max())
+        if hi - lo < 1e-9:
+            lo, hi = lo - 1e-3, hi + 1e-3
+        edges = np.linspace(lo, hi, 61)
+        counts, _ = np.histogram(dev, bins=edges)
+        centers = 0.5 * (edges[:-1] + edges[1:])
+        ax.bar(centers, counts, width=np.diff(edges), color=band_color(centers, tol), edgecolor="0.3",
+               linewidth=0.3, align="center")
+        log_y = counts.max() > 0.6 * counts.sum()  # one bin holds most: show the tails too
+        if log_y:
+            ax.set_yscale("log")
+        reach = max(hi, -lo)
+        if reach < 0.25 * half:
+            # Far inside the zone: plot the data's own range (the zone lines
+            # would squash it into one bar) and say where the zone is.
+            span = 1.15 * reach
+            lines_shown = False
+        else:
+            span = max(reach, half) * 1.12
+        ax.set_xlim(-span, span)
+        s = f"n = {dev.size}\nmean {dev.mean():+.4f} mm\nstd {dev.std(ddof=1) if dev.size > 1 else 0.0:.4f} mm\n" \
+            f"min {lo:+.4f} mm\nmax {hi:+.4f} mm"
+        if not lines_shown:
+            s += f"\nall within 25 % of\nthe zone ±{half:.3f} mm"
+        ax.text(0.02, 0.97, s, transform=ax.transAxes, va="top", ha="left", fontsize=7.5, family="monospace",
+                bbox=dict(boxstyle="round", fc="white", ec="0.7"))
+    if lines_shown:
+        ax.axvspan(-half, half, color=BAND_COLORS[3], alpha=0.10, lw=0)
+        for xv in (-half, half):
+            ax.axvline(xv, ls="--", color="black", lw=1.0)
+        ax.text(half, 1.0, f" +{half:.3f}", transform=ax.get_xaxis_transform(), fontsize=7.5, va="bottom")
+        ax.text(-half, 1.0, f"-{half:.3f} ", transform=ax.get_xaxis_transform(), fontsize=7.5, va="bottom",
+                ha="right")
+    ax.set_xlabel("Signed deviation (mm)", fontsize=9)
+    ax.set_ylabel("Vertices (log scale)" if dev.size and log_y else "Vertices", fontsize=9)
+    ax.tick_params(labelsize=7.5)
+    ax.grid(True, axis="y", lw=0.4, alpha=0.5)
+    return _fig_png(fig)
+
+
+def render_images(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D,
+                  timings: Optional[dict[str, float]] = None) -> dict[str, bytes]:
+    """Every report image (keys :data:`IMAGE_KEYS`) as PNG bytes.
+
+    Parameters
+    ----------
+    insp : bofr_core.pipeline.Inspection
+    n_region_labels : int
+        Defect regions with a callout.
+    window_size : (int, int)
+        Pixels of the 3D images.
+    timings : dict, optional
+        Receives ``images_3d_s`` and ``images_plots_s``.
+    """
+    import time
+
+    t0 = time.perf_counter()
+    imgs = render_3d(insp, n_region_labels=n_region_labels, window_size=window_size)
+    t1 = time.perf_counter()
+    imgs["histogram"] = histogram_png(insp)
+    imgs["pareto"] = pareto_png(insp)
+    t2 = time.perf_counter()
+    if timings is not None:
+        timings["images_3d_s"] = t1 - t0
+        timings["images_plots_s"] = t2 - t1
+    return {k: imgs[k] for k in IMAGE_KEYS}
