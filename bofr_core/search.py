@@ -164,6 +164,8 @@ class Evaluation:
         Registrar iterations.
     seconds : float
         Wall time of registration plus criteria.
+    register_seconds, criteria_seconds : float
+        Its two parts (NaN when the evaluation failed before them).
     ok : bool
         False when the registrar raised or returned non-finite values.
     error : str or None
@@ -191,6 +193,8 @@ class Evaluation:
     error: Optional[str]
     feasible: bool
     warm_start_from: Optional[int] = None
+    register_seconds: float = math.nan
+    criteria_seconds: float = math.nan
     vertices: Optional[np.ndarray] = dataclass_field(default=None, repr=False, compare=False)
     field: Optional[Callable[[np.ndarray], np.ndarray]] = dataclass_field(default=None, repr=False, compare=False)
 
@@ -202,7 +206,8 @@ class Evaluation:
         """JSON-ready record: every parameter under its own name, then the criteria (NaN -> None)."""
         d: dict[str, Any] = {"index": self.index}
         d.update({k: float(v) for k, v in self.params.items()})
-        for k in ("hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds"):
+        for k in ("hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds", "register_seconds",
+                  "criteria_seconds"):
             d[k] = _json_float(getattr(self, k))
         d.update(
             iterations=int(self.iterations),
@@ -226,7 +231,8 @@ class Evaluation:
             hausdorff=f("hausdorff"), strain=f("strain"), stretch=f("stretch"), qos=f("qos"),
             max_vertex_strain=f("max_vertex_strain"), iterations=int(d.get("iterations", 0)),
             seconds=f("seconds"), ok=bool(d["ok"]), error=d.get("error"), feasible=bool(d.get("feasible", True)),
-            warm_start_from=d.get("warm_start_from"),
+            warm_start_from=d.get("warm_start_from"), register_seconds=f("register_seconds"),
+            criteria_seconds=f("criteria_seconds"),
         )
 
 
@@ -548,7 +554,8 @@ def _search_parameters(registrar: Any, settings: SearchSettings) -> list[Paramet
     names = [p.name for p in params]
     if len(set(names)) != len(names):
         raise InputError(f"registrar parameters have duplicate names: {names}")
-    reserved = {"index", "hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds",
+    reserved = {"index", "hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds", "register_seconds",
+                "criteria_seconds",
                 "iterations", "ok", "error", "feasible", "warm_start_from"}
     clash = reserved.intersection(names)
     if clash:
@@ -722,6 +729,8 @@ class _BlackBox:
             if initial is not None:
                 kwargs["initial"] = initial
             out = self.registrar.register(dict(params), **kwargs)
+            t_reg = time.perf_counter()
+            res["register_seconds"] = t_reg - t0
             res["iterations"] = int(getattr(out, "iterations", 0) or 0)
             v = np.asarray(out.vertices, dtype=np.float64)
             if v.shape != self.scan.vertices.shape:
@@ -729,6 +738,7 @@ class _BlackBox:
             if not np.all(np.isfinite(v)):
                 raise FloatingPointError("registrar returned non-finite vertices (diverged)")
             c = _criteria.evaluate(self.scan, v, self.cad, noise=self.noise, cad_query=self.cad_query)
+            res["criteria_seconds"] = time.perf_counter() - t_reg
             sc = c.scalars()
             mvs = float(np.max(c.vertex_strain)) if c.vertex_strain.size else 0.0
             if not all(math.isfinite(x) for x in sc.values()) or not math.isfinite(mvs):
@@ -866,6 +876,8 @@ class _Run:
             max_vertex_strain=mvs,
             iterations=int(res["iterations"]),
             seconds=float(res["seconds"]),
+            register_seconds=float(res.get("register_seconds", math.nan)),
+            criteria_seconds=float(res.get("criteria_seconds", math.nan)),
             ok=ok,
             error=res["error"],
             feasible=bool(feasible),

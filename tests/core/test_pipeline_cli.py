@@ -91,7 +91,7 @@ def test_inspect_is_deterministic(inspected, tmp_path):
     assert rc == 0
     a = json.loads((inspected / "result.json").read_text())
     b = json.loads((tmp_path / "result.json").read_text())
-    strip = lambda evs: [{k: v for k, v in e.items() if k != "seconds"} for e in evs]  # noqa: E731
+    strip = lambda evs: [{k: v for k, v in e.items() if not k.endswith("seconds")} for e in evs]  # noqa: E731
     assert strip(a["evaluations"]) == strip(b["evaluations"])
     assert a["pareto"] == b["pareto"] and a["selected"] == b["selected"]
 

@@ -171,7 +171,7 @@ def prepared(cls, problem):
 
 def records(res):
     """Comparable view of a result (wall times dropped)."""
-    ev = [{k: v for k, v in e.to_dict().items() if k != "seconds"} for e in res.evaluations]
+    ev = [{k: v for k, v in e.to_dict().items() if not k.endswith("seconds")} for e in res.evaluations]
     verts = [None if e.vertices is None else e.vertices.tobytes() for e in res.evaluations]
     return ev, verts, res.pareto, res.selected, res.selection_reason, res.nomad_pareto
 

@@ -1,0 +1,215 @@
+"""Accuracy benchmark: known defects through registration, every case, every method
+===============================================================================
+
+For each virtual case study of :mod:`bofr_core.synthetic` (A1-A3, B, C, D)
+and each method (``sheet``, ``bofr2``, ``bofr1``, and ``rigid``: the best
+rigid fit with no flexible step, what a conventional CAI tool reports), this
+runs the same inspection as ``bofr inspect`` on the files ``bofr synth``
+writes (with the case's named contour zones, ``--zones``), then compares every
+estimated defect amplitude (EDA) with the known one (KDA):
+
+* hole: the measured in-plane position deviation of the hole centre;
+* contour zone: the zone's median signed in-plane deviation;
+* dent: the peak signed surface deviation over the dent's vertices.
+
+MAE (paper Eq. 8) is ``|KDA - EDA| / tolerance`` per defect (tolerance 1 mm);
+SAE (Eq. 9) is the 95th percentile of the per-vertex ``|KDA - EDA|`` over all
+defect vertices (a hole's or zone's vertices carry its estimate, a dent's
+vertices their own deviation). The surface fit is the 95th percentile of the
+registered scan's distance to the CAD, excluding defect vertices.
+
+Targets (issue 4) for the default method on every case: every hole and
+contour defect within 100 um, SAE <= 50 um, zero-amplitude defects below
+50 um, dents within 100 um, fit p95 <= 40 um.
+
+Usage::
+
+    python benchmarks/accuracy.py                       # everything (several minutes)
+    python benchmarks/accuracy.py --cases A1,B --methods sheet,rigid --evals 20
+
+Writes ``benchmarks/results/accuracy.json`` and ``accuracy.md`` (the table
+the README quotes) and prints the table.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bofr_core.align import align_rigid  # noqa: E402
+from bofr_core.criteria import evaluate  # noqa: E402
+from bofr_core.defects import identify_defects  # noqa: E402
+from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
+from bofr_core.proximity import SurfaceQuery  # noqa: E402
+from bofr_core.synthetic import CASES, make_case, write_case  # noqa: E402
+
+TOL = 1.0
+PAPER_BOFR2_WORST_UM = {"B": 84, "C": 215, "D": 105}  # paper Tables 2-4, worst |KDA - EDA|
+RESULTS = ROOT / "benchmarks" / "results"
+
+
+def rigid_only(cad_path: Path, scan_path: Path, zones: list[dict]):
+    """Best rigid fit, no flexible step: (registered vertices, defects, criteria)."""
+    from bofr_core.io import read_mesh
+
+    cad, _ = read_mesh(cad_path)
+    scan, _ = read_mesh(scan_path)
+    q = SurfaceQuery(cad)
+    al = align_rigid(scan, cad, cad_query=q)
+    v = al.apply(scan.vertices)
+    reg = scan.copy(vertices=v)
+    crit = evaluate(scan.copy(vertices=v), v, cad, cad_query=q)
+    return v, identify_defects(reg, cad, cad_query=q, tolerance=TOL, zones=zones), crit
+
+
+def score(case, defects, reg_to_cad: np.ndarray) -> dict:
+    """Every defect's KDA vs EDA, MAE, SAE and the surface fit."""
+    rows = []
+    per_vertex_err: list[np.ndarray] = []
+    zones = {z.name: z for z in defects.contours}
+    defect_vertices = np.zeros(case.scan.n_vertices, dtype=bool)
+    for d in case.defects:
+        ids = np.asarray(case.defect_vertex_ids.get(d.id, []), dtype=np.int64)
+        defect_vertices[ids] = True
+        if d.kind == "hole":
+            c = np.asarray(d.params["centre"])
+            h = min(defects.holes, key=lambda h: np.linalg.norm(np.asarray(h.nominal_center) - c))
+            eda = float(h.deviation)
+        elif d.kind == "contour":
+            name = d.zone if d.zone.startswith("contour") else f"contour-{d.zone}"
+            eda = float(zones[name].median)
+        else:  # dent: peak signed deviation over its vertices, along the dent's sign
+            dev = defects.deviation[ids]
+            sign = np.sign(d.params.get("height_mm", d.amplitude_mm)) or 1.0
+            eda = float(np.max(sign * dev)) if len(ids) else float("nan")
+            kda_v = np.abs(case.kda[ids])
+            per_vertex_err.append(np.abs(kda_v - sign * dev))
+        kda = float(d.amplitude_mm)
+        err = abs(kda - eda)
+        if d.kind != "dent":
+            per_vertex_err.append(np.full(len(ids), err))
+        rows.append({"id": d.id, "kind": d.kind, "zone": d.zone, "kda_mm": kda, "eda_mm": eda,
+                     "error_um": 1000 * err, "mae": err / TOL})
+    defect_vertices |= case.kda > 0
+    errs = np.concatenate(per_vertex_err) if per_vertex_err else np.zeros(1)
+    fit = float(np.percentile(reg_to_cad[~defect_vertices], 95))
+    holes_contours = [r for r in rows if r["kind"] != "dent"]
+    zero = [r for r in rows if r["kda_mm"] == 0]
+    dents = [r for r in rows if r["kind"] == "dent"]
+    return {
+        "defects": rows,
+        "worst_hole_contour_um": max(r["error_um"] for r in holes_contours),
+        "worst_zero_um": max((r["error_um"] for r in zero), default=float("nan")),
+        "worst_dent_um": max((r["error_um"] for r in dents), default=float("nan")),
+        "mae_max": max(r["mae"] for r in rows),
+        "mae_mean": float(np.mean([r["mae"] for r in rows])),
+        "sae_um": 1000 * float(np.percentile(errs, 95)),
+        "fit_p95_um": 1000 * fit,
+    }
+
+
+def targets_met(s: dict) -> dict:
+    """The issue's targets, each True/False."""
+    return {
+        "hole_contour<=100um": s["worst_hole_contour_um"] <= 100,
+        "sae<=50um": s["sae_um"] <= 50,
+        "zero<50um": not (s["worst_zero_um"] >= 50),
+        "dent<=100um": not (s["worst_dent_um"] > 100),
+        "fit_p95<=40um": s["fit_p95_um"] <= 40,
+    }
+
+
+def run(cases: list[str], methods: list[str], evals: int, workers: int) -> list[dict]:
+    out = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in cases:
+            case = make_case(name, seed=0)
+            paths = write_case(case, Path(tmp) / name)
+            zones = json.loads(paths["zones"].read_text())["zones"]
+            for method in methods:
+                t0 = time.perf_counter()
+                if method == "rigid":
+                    _, defects, crit = rigid_only(paths["cad"], paths["scan"], zones)
+                    info = {"selected": None}
+                else:
+                    settings = InspectionSettings(method=method, evals=evals, tolerance=TOL, workers=workers,
+                                                  zones=zones)
+                    insp = run_inspection(paths["cad"], paths["scan"], settings)
+                    defects, crit = insp.defects, insp.criteria
+                    ev = insp.search.evaluations[insp.selected]
+                    info = {"selected": insp.selected, "params": ev.params, "evaluations": len(insp.search.evaluations),
+                            "pareto": len(insp.search.pareto), "timing": insp.timing}
+                seconds = time.perf_counter() - t0
+                s = score(case, defects, crit.reg_to_cad)
+                row = {"case": name, "method": method, "seconds": seconds, **info, **s,
+                       "hausdorff": crit.hausdorff, "strain": crit.strain, "qos": crit.qos}
+                row["targets"] = targets_met(s)
+                out.append(row)
+                print(f"{name:3s} {method:6s} {seconds:6.1f} s  holes/contours worst {s['worst_hole_contour_um']:7.1f} um"
+                      f"  zero {s['worst_zero_um']:6.1f}  dent {s['worst_dent_um']:6.1f}  SAE {s['sae_um']:6.1f}"
+                      f"  fit p95 {s['fit_p95_um']:6.1f} um", flush=True)
+    return out
+
+
+def table(rows: list[dict]) -> str:
+    """Markdown: one line per case and method, then per-defect detail."""
+    lines = [
+        "| case | method | worst hole/contour error (um) | worst zero-amplitude (um) | dent error (um) | MAE max | SAE (um) "
+        "| fit p95 (um) | paper BOFR-2 worst (um) | time (s) | targets |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        met = r["targets"]
+        ok = "all met" if all(met.values()) else "missed: " + ", ".join(k for k, v in met.items() if not v)
+        lines.append(
+            f"| {r['case']} | {r['method']} | {r['worst_hole_contour_um']:.0f} | {r['worst_zero_um']:.0f} | "
+            f"{r['worst_dent_um']:.0f} | {100 * r['mae_max']:.1f} % | {r['sae_um']:.0f} | {r['fit_p95_um']:.0f} | "
+            f"{PAPER_BOFR2_WORST_UM.get(r['case'], '-')} | {r['seconds']:.1f} | {ok} |"
+        )
+    lines += ["", "Per defect, known amplitude (KDA) and estimated amplitude (EDA), um:", ""]
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    lines.append("| case | defect | KDA | " + " | ".join(f"{m} EDA (err)" for m in methods) + " |")
+    lines.append("|---|---|---|" + "---|" * len(methods))
+    for case in dict.fromkeys(r["case"] for r in rows):
+        per = {r["method"]: {d["id"]: d for d in r["defects"]} for r in rows if r["case"] == case}
+        ids = list(next(iter(per.values())).keys())
+        for i in ids:
+            k = next(iter(per.values()))[i]["kda_mm"]
+            cells = []
+            for m in methods:
+                d = per.get(m, {}).get(i)
+                cells.append("-" if d is None else f"{1000 * d['eda_mm']:.0f} ({d['error_um']:.0f})")
+            lines.append(f"| {case} | {i} | {1000 * k:.0f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--cases", default=",".join(CASES))
+    ap.add_argument("--methods", default="sheet,bofr2,bofr1,rigid")
+    ap.add_argument("--evals", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default=str(RESULTS / "accuracy"), help="output path stem (.json and .md)")
+    a = ap.parse_args()
+    rows = run(a.cases.split(","), a.methods.split(","), a.evals, a.workers)
+    md = table(rows)
+    print()
+    print(md)
+    stem = Path(a.out)
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    cmd = "python benchmarks/accuracy.py " + " ".join(sys.argv[1:])
+    stem.with_suffix(".json").write_text(json.dumps({"command": cmd.strip(), "units": "um unless stated",
+                                                     "rows": rows}, indent=1, default=float) + "\n")
+    stem.with_suffix(".md").write_text(f"Command: `{cmd.strip()}`\n\n" + md)
+
+
+if __name__ == "__main__":
+    main()
