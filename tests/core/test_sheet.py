@@ -1,0 +1,266 @@
+"""Thin-sheet registrar on a small bent panel with known truth.
+
+The panel (240 x 160 mm, one hole) is meshed with Triangle: the scan densely
+(~2 vertices / cm^2), the CAD coarsely (~0.6 / cm^2) and independently. The
+manufactured part has the hole moved 0.5 mm in x and a 0.4 mm cos^2 bump, and
+12.8 um of normal noise; the free-state scan is that part bent isometrically
+along x (a unit-speed curve whose curvature goes from 0 at the free ends up to
+~1.5e-3 / mm, like the paper-sized cases: ~9 mm of sag on this small panel)
+with the bump and
+noise riding along the bent normal, then rigidly placed on the CAD by the
+best rigid fit to the truth (as a pre-alignment would).
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import triangle
+
+from bofr_core.errors import Cancelled, InputError
+from bofr_core.mesh import Mesh
+from bofr_core.progress import CancelToken
+from bofr_core.proximity import SurfaceQuery
+from bofr_core.registrar import Parameter, Registrar
+from bofr_core.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _polar_2
+
+W, H = 240.0, 160.0
+HOLE_C, HOLE_R = np.array([80.0, 90.0]), 10.0
+SHIFT = np.array([0.5, 0.0])
+BUMP_C, BUMP_R, BUMP_H = np.array([205.0, 70.0]), 25.0, 0.4
+SIGMA = 0.0128
+
+
+def _mesh_panel(hole_c: np.ndarray, max_area: float) -> Mesh:
+    """Rectangle with one circular hole, boundary spacing ~ the interior edge length."""
+    h = np.sqrt(4.0 * max_area / np.sqrt(3.0))
+    per = [np.linspace(0, 1, max(int(np.ceil(L / h)), 2), endpoint=False) for L in (W, H, W, H)]
+    c = np.array([[0, 0], [W, 0], [W, H], [0, H]], float)
+    outer = np.vstack([c[k] + t[:, None] * (c[(k + 1) % 4] - c[k]) for k, t in enumerate(per)])
+    nh = max(int(np.ceil(2 * np.pi * HOLE_R / h)), 24)
+    a = np.linspace(0, 2 * np.pi, nh, endpoint=False)
+    hole = hole_c + HOLE_R * np.c_[np.cos(a), np.sin(a)]
+    no = len(outer)
+    seg = np.vstack([np.c_[np.arange(no), (np.arange(no) + 1) % no],
+                     no + np.c_[np.arange(nh), (np.arange(nh) + 1) % nh]])
+    t = triangle.triangulate(dict(vertices=np.vstack([outer, hole]), segments=seg, holes=[hole_c]),
+                             f"pq30a{max_area}Y")
+    v = t["vertices"]
+    return Mesh(np.c_[v, np.zeros(len(v))], t["triangles"])
+
+
+def _bend(p: np.ndarray, sag_scale: float = 1.0) -> np.ndarray:
+    """Isometric bending along x: (x, y, z) -> C(x) + y e_y + z N(x), C unit speed."""
+    s = np.linspace(-5.0, W + 5.0, 20001)
+    # Zero at the (moment-free) ends, like a panel sagging between two supports.
+    u = np.clip(s / W, 0.0, 1.0)
+    kappa = sag_scale * 1.9e-3 * np.sin(np.pi * u) * (1.0 + 0.4 * np.cos(2 * np.pi * u))
+    ds = s[1] - s[0]
+    theta = np.concatenate([[0.0], np.cumsum(0.5 * (kappa[1:] + kappa[:-1]) * ds)])
+    theta -= np.interp(W / 2, s, theta)
+    X = np.concatenate([[0.0], np.cumsum(0.5 * (np.cos(theta[1:]) + np.cos(theta[:-1])) * ds)])
+    Z = np.concatenate([[0.0], np.cumsum(0.5 * (np.sin(theta[1:]) + np.sin(theta[:-1])) * ds)])
+    th = np.interp(p[:, 0], s, theta)
+    x = np.interp(p[:, 0], s, X) - p[:, 2] * np.sin(th)
+    z = np.interp(p[:, 0], s, Z) + p[:, 2] * np.cos(th)
+    return np.c_[x, p[:, 1], z]
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """src rigidly moved onto dst (least squares)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    U, _, Vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    return (src - cs) @ (Vt.T @ D @ U.T).T + cd
+
+
+def _circle_centre(pts: np.ndarray) -> np.ndarray:
+    A = np.c_[2 * pts[:, 0], 2 * pts[:, 1], np.ones(len(pts))]
+    return np.linalg.lstsq(A, (pts[:, :2] ** 2).sum(1), rcond=None)[0][:2]
+
+
+class Panel:
+    def __init__(self, sag_scale: float = 1.0) -> None:
+        self.cad = _mesh_panel(HOLE_C, 100.0)
+        man = _mesh_panel(HOLE_C + SHIFT, 22.0)
+        v = man.vertices.copy()
+        r = np.linalg.norm(v[:, :2] - BUMP_C, axis=1)
+        v[:, 2] = np.where(r < BUMP_R, BUMP_H * np.cos(np.pi * r / (2 * BUMP_R)) ** 2, 0.0)
+        v[:, 2] += np.random.default_rng(0).normal(0.0, SIGMA, len(v))
+        self.truth = v
+        bent = _bend(v, sag_scale)
+        self.scan = Mesh(_kabsch(bent, v), man.faces, "scan")
+        self.cq = SurfaceQuery(self.cad)
+        loops = self.scan.boundary_loops
+        self.hole = loops[1]
+        self.bump = np.where(r < 0.5 * BUMP_R)[0]
+        self.peak = int(np.argmin(r))
+        self.away = (r > 1.5 * BUMP_R) & (np.linalg.norm(v[:, :2] - HOLE_C, axis=1) > HOLE_R + 8)
+
+
+@pytest.fixture(scope="module")
+def panel() -> Panel:
+    return Panel()
+
+
+@pytest.fixture(scope="module")
+def registrar(panel: Panel) -> SheetRegistrar:
+    reg = SheetRegistrar()
+    reg.prepare(panel.scan, panel.cad, panel.cq)
+    return reg
+
+
+DEFAULT = {"stiffness": STIFFNESS.initial, "boundary": BOUNDARY.initial}
+
+
+@pytest.fixture(scope="module")
+def cold(registrar: SheetRegistrar):
+    return registrar.register(DEFAULT)
+
+
+def test_protocol_and_parameters() -> None:
+    reg = SheetRegistrar()
+    assert isinstance(reg, Registrar)
+    assert reg.name == "sheet"
+    assert [p.name for p in reg.parameters] == ["stiffness", "boundary"]
+    for p in reg.parameters:
+        assert isinstance(p, Parameter) and p.log and p.lower < p.initial < p.upper
+
+
+def test_polar_and_dihedral_helpers() -> None:
+    rng = np.random.default_rng(3)
+    F = rng.normal(size=(50, 3, 2))
+    R, S = _polar_2(F)
+    np.testing.assert_allclose(np.einsum("mij,mjk->mik", R, S), F, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("mji,mjk->mik", R, R), np.broadcast_to(np.eye(2), (50, 2, 2)), atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(S) > 0)
+    x = rng.normal(size=(4, 3))
+    flaps = np.array([[0, 1, 2, 3]])
+    th, g = _dihedral(x, flaps)
+    fd = np.zeros(12)
+    for k in range(12):
+        xp, xm = x.copy().ravel(), x.copy().ravel()
+        xp[k] += 1e-6
+        xm[k] -= 1e-6
+        fd[k] = (_dihedral(xp.reshape(4, 3), flaps)[0] - _dihedral(xm.reshape(4, 3), flaps)[0])[0] / 2e-6
+    np.testing.assert_allclose(g[0], fd, atol=1e-7)
+
+
+def test_stays_at_rest_at_the_truth(panel: Panel, registrar: SheetRegistrar) -> None:
+    out = registrar.register(DEFAULT, initial=panel.truth)
+    move = out.vertices - panel.truth
+    inplane = np.linalg.norm(move[:, :2], axis=1)
+    # The truth is (up to noise) a stationary point: nothing slides in the plane.
+    assert np.sqrt(np.mean(inplane**2)) < 0.020
+    assert inplane.max() < 0.060
+    assert out.converged
+
+
+def test_converges_from_the_bent_state(panel: Panel, cold) -> None:
+    d0 = panel.cq.closest(panel.scan.vertices).distance
+    assert np.percentile(d0, 95) > 3.0  # it really starts bent (mm)
+    d = panel.cq.closest(cold.vertices).distance
+    assert cold.converged
+    assert np.percentile(d, 95) < 0.1
+    assert np.percentile(d[panel.away], 95) < 0.040  # fitted to the noise away from the defects
+    err = np.linalg.norm(cold.vertices - panel.truth, axis=1)
+    assert np.percentile(err[panel.away], 95) < 0.040
+    info = cold.info
+    assert info["iterations"] == cold.iterations and info["surface_distance_mm"]["p95"] < 0.1
+    assert set(info["energy"]) >= {"total", "membrane", "surface", "boundary"}
+
+
+def test_keeps_the_shifted_hole(panel: Panel, cold) -> None:
+    got = _circle_centre(cold.vertices[panel.hole])
+    true = _circle_centre(panel.truth[panel.hole])
+    assert np.linalg.norm(true - (HOLE_C + SHIFT)) < 0.01  # the fit itself is exact here
+    # measured shift within 100 um of the planted 0.5 mm (measured ~15 um)
+    assert np.linalg.norm((got - HOLE_C) - SHIFT) < 0.100
+
+
+def test_keeps_the_bump(panel: Panel, cold) -> None:
+    h_peak = panel.cq.signed_distance(cold.vertices[[panel.peak]])[0][0]
+    true_peak = panel.truth[panel.peak, 2]
+    # Bent at ~1e-3 / mm, the bump's own metric changes by ~4e-4 (it rides the
+    # bent normal), which an isometry-preserving registration cannot undo
+    # exactly: it keeps ~68 % of the bump here (the paper-sized cases, less
+    # curved, keep 80-95 %). Ask for 60 %.
+    assert h_peak > 0.6 * true_peak
+    h = panel.cq.signed_distance(cold.vertices[panel.bump])[0]
+    assert np.max(np.abs(h - panel.truth[panel.bump, 2])) < 0.150
+
+
+def test_deterministic(panel: Panel, registrar: SheetRegistrar, cold) -> None:
+    again = registrar.register(DEFAULT)
+    assert np.array_equal(again.vertices, cold.vertices)
+    assert again.iterations == cold.iterations
+    # A fresh registrar (no cached state) gives the same bits too.
+    other = SheetRegistrar()
+    other.prepare(panel.scan, panel.cad, panel.cq)
+    assert np.array_equal(other.register(DEFAULT).vertices, cold.vertices)
+
+
+def test_warm_start_is_quick(panel: Panel, registrar: SheetRegistrar, cold) -> None:
+    out = registrar.register(DEFAULT, initial=cold.vertices)
+    assert out.iterations <= 2
+    assert np.abs(out.vertices - cold.vertices).max() < 0.005
+    near = registrar.register({"stiffness": 3 * STIFFNESS.initial, "boundary": 0.5}, initial=cold.vertices)
+    assert near.converged and near.iterations < cold.iterations
+
+
+def test_cancellation_within_one_iteration(registrar: SheetRegistrar) -> None:
+    token = CancelToken()
+    events = []
+
+    def progress(ev):
+        events.append(ev)
+        assert ev.stage == "sheet"
+        token.cancel()
+
+    with pytest.raises(Cancelled):
+        registrar.register(DEFAULT, progress=progress, cancel=token)
+    assert len(events) == 1
+    pre = CancelToken()
+    pre.cancel()
+    with pytest.raises(Cancelled):
+        registrar.register(DEFAULT, cancel=pre)
+
+
+@pytest.mark.parametrize("bad", [
+    {"stiffness": 0.0, "boundary": 1.0},
+    {"stiffness": -1.0, "boundary": 1.0},
+    {"stiffness": float("nan"), "boundary": 1.0},
+    {"stiffness": 1e7, "boundary": float("inf")},
+    {"stiffness": 1e7, "boundary": 0.0},
+    {"stiffness": 1e7},
+    {"stiffness": "stiff", "boundary": 1.0},
+])
+def test_bad_parameters(registrar: SheetRegistrar, bad) -> None:
+    with pytest.raises(InputError):
+        registrar.register(bad)
+
+
+def test_bad_initial_and_unprepared(registrar: SheetRegistrar, panel: Panel) -> None:
+    with pytest.raises(InputError):
+        registrar.register(DEFAULT, initial=np.zeros((3, 3)))
+    bad = panel.truth.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(InputError):
+        registrar.register(DEFAULT, initial=bad)
+    with pytest.raises(InputError):
+        SheetRegistrar().register(DEFAULT)
+
+
+def test_field_carries_the_registration(panel: Panel, cold) -> None:
+    rest = panel.scan.vertices
+    f = panel.scan.faces
+    disp = cold.field(rest)
+    np.testing.assert_allclose(rest + disp, cold.vertices, atol=1e-9)
+    # On-surface points interpolate barycentrically ...
+    cen = rest[f].mean(axis=1)
+    np.testing.assert_allclose(cen + cold.field(cen), cold.vertices[f].mean(axis=1), atol=1e-9)
+    # ... and points off the surface keep their offset, turned with their triangle.
+    n_rest = panel.scan.face_normals()
+    off = cen + 0.05 * n_rest
+    moved = off + cold.field(off)
+    n_reg = panel.scan.face_normals(cold.vertices)
+    np.testing.assert_allclose(moved - cold.vertices[f].mean(axis=1), 0.05 * n_reg, atol=2e-4)
