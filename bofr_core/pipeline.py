@@ -41,6 +41,11 @@ from .proximity import SurfaceQuery
 RESULT_FORMAT = "bofr-inspect-result"
 METHODS = ("sheet", "bofr2", "bofr1")
 DEFAULT_METHOD = "sheet"
+DEFAULT_EVALS = {"sheet": 20, "bofr2": 50, "bofr1": 50}
+"""Default search budget per method: the paper's 50 for CPD; 20 for the sheet
+registrar, whose two parameters are well behaved (measured on case A1: the
+20- and 50-evaluation searches give holes and contours within 21 and 27 um,
+the 50-evaluation one in 2.4x the time)."""
 
 
 @dataclass
@@ -51,8 +56,9 @@ class InspectionSettings:
     ----------
     method : str
         ``"sheet"`` (default), ``"bofr2"`` or ``"bofr1"``; see the module docstring.
-    evals : int
-        Black-box evaluation budget of the search (the paper used 50).
+    evals : int or None
+        Black-box evaluation budget of the search; None takes the method's
+        default (:data:`DEFAULT_EVALS`: 50 for CPD as in the paper, 20 for sheet).
     tolerance : float
         Overall profile tolerance, mm (the paper's virtual cases: 1.0).
     noise : float
@@ -84,7 +90,7 @@ class InspectionSettings:
     """
 
     method: str = DEFAULT_METHOD
-    evals: int = 50
+    evals: Optional[int] = None
     tolerance: float = 1.0
     noise: float = 0.025
     w: float = 0.1
@@ -99,6 +105,10 @@ class InspectionSettings:
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
     alpha: float = 0.05
     zones: list[dict[str, Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.evals is None:
+            self.evals = DEFAULT_EVALS.get(self.method, 50)
 
     def validate(self) -> None:
         """Raise InputError naming the first unusable setting."""

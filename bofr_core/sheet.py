@@ -109,10 +109,14 @@ from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery, closest_point_on_triangles
 from .registrar import Parameter, RegistrationOutput
 
+# Bounds, measured on the virtual cases (benchmarks/accuracy.py): below 1e3
+# the boundary term pulls contour and hole defects in; above about 1e6 the
+# search's low-strain members start to iron out dents (case B lost 114 um of a
+# 450 um dent at 1e9 and 107 um at 1e7, 28 um with the bound at 1e6).
 STIFFNESS = Parameter(
     name="stiffness",
     lower=1.0e3,
-    upper=1.0e9,
+    upper=1.0e6,
     initial=1.0e5,
     log=True,
     doc="In-plane membrane stiffness relative to the surface pull, mm^2: "
