@@ -359,21 +359,24 @@ def inspect_meshes(
     scan_info = scan_info or InputInfo("", scan.name, scan.n_vertices, scan.n_faces, "", {"warnings": []})
     cad_query = SurfaceQuery(cad)
 
+    # Simplify first (in the scanner's frame), so that the alignment and the
+    # search both work on the small mesh; a rigid motion commutes with it.
     t0 = time.perf_counter()
     check(cancel)
-    if s.align:
-        alignment = align_rigid(scan, cad, cad_query=cad_query, progress=progress, cancel=cancel)
-    else:
-        alignment = AlignmentResult.identity()
-    aligned = scan.copy(vertices=alignment.apply(scan.vertices))
-    timing["align_s"] = time.perf_counter() - t0
+    if scan.n_faces > s.max_scan_triangles:
+        emit(progress, Progress("simplify", 0, 1, f"simplifying the scan to {s.max_scan_triangles} triangles"))
+    coarse = simplify(scan, s.max_scan_triangles)
+    timing["simplify_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     check(cancel)
-    if aligned.n_faces > s.max_scan_triangles:
-        emit(progress, Progress("simplify", 0, 1, f"simplifying the scan to {s.max_scan_triangles} triangles"))
-    work = simplify(aligned, s.max_scan_triangles)
-    timing["simplify_s"] = time.perf_counter() - t0
+    if s.align:
+        alignment = align_rigid(coarse, cad, cad_query=cad_query, progress=progress, cancel=cancel)
+    else:
+        alignment = AlignmentResult.identity()
+    aligned = scan.copy(vertices=alignment.apply(scan.vertices))
+    work = aligned if coarse is scan else coarse.copy(vertices=alignment.apply(coarse.vertices))
+    timing["align_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     registrar = make_registrar(s)
