@@ -1,0 +1,109 @@
+"""Application bootstrap
+=====================
+
+``main()`` is the entry point of the ``bofr-gui`` script and of
+``python -m app``: it creates the :class:`QApplication`, the main window, and
+optionally opens inputs, runs an inspection and saves screenshots (for the
+README and for smoke tests under Xvfb)::
+
+    bofr-gui [CAD SCAN] [--demo] [--run] [--evals N] [--method M]
+             [--screenshot window.png] [--quit]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Optional, Sequence
+
+ORGANIZATION = "BOFR"
+APPLICATION = "BOFR Inspect"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="bofr-gui", description="BOFR Inspect desktop application")
+    p.add_argument("cad", nargs="?", help="nominal CAD mesh to open")
+    p.add_argument("scan", nargs="?", help="free-state scan mesh to open")
+    p.add_argument("--demo", action="store_true", help="open the bundled demo case")
+    p.add_argument("--run", action="store_true", help="start the inspection once both inputs are open")
+    p.add_argument("--evals", type=int, help="evaluation budget of that run (default: the remembered setting)")
+    p.add_argument("--method", help="method of that run (sheet, bofr2, bofr1)")
+    p.add_argument("--screenshot", metavar="PNG", help="after the run, save a picture of the whole window")
+    p.add_argument("--quit", action="store_true", help="quit after the run (and the screenshot)")
+    return p
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    """Start the application; returns the exit code."""
+    args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
+    from PySide6.QtWidgets import QApplication
+
+    from .main_window import MainWindow
+
+    app = QApplication.instance() or QApplication([sys.argv[0]])
+    app.setOrganizationName(ORGANIZATION)
+    app.setApplicationName(APPLICATION)
+    win = MainWindow()
+    win.show()
+    if args.demo:
+        win.controller.open_demo()
+    elif args.cad and args.scan:
+        win.controller.open_input("cad", args.cad)
+        win.controller.open_input("scan", args.scan)
+    if args.run or args.screenshot or args.quit:
+        _script(app, win, args)
+    code = int(app.exec())
+    dispose()
+    return code
+
+
+def dispose() -> None:
+    """Delete closed widgets now, on the GUI thread, and collect their Python cycles
+    here too (a collection triggered on a worker thread must not destroy Qt or
+    OpenGL objects)."""
+    import gc
+
+    from PySide6.QtCore import QCoreApplication, QEvent
+
+    QCoreApplication.sendPostedEvents(None, QEvent.Type.DeferredDelete)
+    gc.collect()
+
+
+def _script(app, win, args: argparse.Namespace) -> None:
+    """Run once both inputs are in, then screenshot and quit as asked."""
+    from PySide6.QtCore import QTimer
+
+    c = win.controller
+    started = {"run": False}
+
+    def maybe_run(*_) -> None:
+        if started["run"] or not c.can_run():
+            return
+        started["run"] = True
+        s = win.settings_panel.settings()
+        if args.evals:
+            s.evals = args.evals
+        if args.method:
+            s.method = args.method
+        win.settings_panel.set_settings(s)  # show what runs
+        win.run()
+
+    def finish(status: str) -> None:
+        def shoot() -> None:
+            if args.screenshot:
+                win.grab().save(args.screenshot)
+                print(f"wrote {args.screenshot}")
+            if args.quit:
+                win.close()
+                app.quit()
+        QTimer.singleShot(1500, shoot)  # let the views draw the result first
+
+    if args.run:
+        c.inputChanged.connect(lambda *_: QTimer.singleShot(0, maybe_run))
+        c.busyChanged.connect(lambda busy: None if busy else QTimer.singleShot(0, maybe_run))
+        c.runEnded.connect(finish)
+    else:
+        QTimer.singleShot(3000, lambda: finish("shown"))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,377 @@
+"""Main window
+===========
+
+Layout, menus, toolbar, docks and the wiring between the controller's
+signals and the widgets. No algorithm and no state beyond what Qt needs: the
+session lives in :class:`app.controller.SessionController`.
+
+Central: the 3D view. Left dock: inputs, run, settings. Right dock: the live
+Pareto front. Bottom dock: the defects table.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+from PySide6.QtCore import QSettings, Qt
+from PySide6.QtGui import QAction, QCloseEvent, QDragEnterEvent, QDropEvent, QKeySequence
+from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBox, QScrollArea, QStyle,
+                               QVBoxLayout, QWidget)
+
+from bofr_core import __version__
+
+from .controller import SessionController
+from .defects_table import DefectsTable
+from .inputs_panel import InputsPanel, RunPanel, dropped_paths
+from .pareto_plot import ParetoPlot
+from .scene_view import SceneView
+from .settings_panel import SettingsPanel
+
+MESH_FILTER = "Meshes (*.stl *.ply *.off *.obj *.vtk *.vtp);;All files (*)"
+TITLE = "BOFR Inspect"
+
+
+def name_hint(path: Path) -> Optional[str]:
+    """``"cad"`` or ``"scan"`` when the file name says so, else None."""
+    n = path.stem.lower()
+    if "cad" in n or "nominal" in n:
+        return "cad"
+    if "scan" in n:
+        return "scan"
+    return None
+
+
+def role_for(path: Path, empty: list[str]) -> str:
+    """Which input a dropped file most likely is: by its name, else the first empty slot."""
+    return name_hint(path) or (empty[0] if empty else "scan")
+
+
+class MainWindow(QMainWindow):
+    """The inspector's whole workflow in one window.
+
+    Parameters
+    ----------
+    store : QSettings, optional
+        Where settings, recent files and the window layout are remembered.
+    """
+
+    def __init__(self, store: Optional[QSettings] = None, parent: Optional[QWidget] = None) -> None:
+        super().__init__(parent)
+        self.store = store if store is not None else QSettings()
+        self.setWindowTitle(TITLE)
+        self.setAcceptDrops(True)
+        # Deleted (C++ side, on the GUI thread) when closed: never later by Python's
+        # garbage collector, which may run on a worker thread.
+        self.setAttribute(Qt.WidgetAttribute.WA_DeleteOnClose)
+        self.controller = SessionController(self.store, self)
+        self._closed = False
+
+        self.scene = SceneView()
+        self.setCentralWidget(self.scene)
+        self.inputs, self.run_panel, self.settings_panel = InputsPanel(), RunPanel(), SettingsPanel()
+        self.settings_panel.restore(self.store)
+        left = QWidget()
+        ll = QVBoxLayout(left)
+        ll.setContentsMargins(2, 2, 2, 2)
+        for w in (self.inputs, self.run_panel, self.settings_panel):
+            ll.addWidget(w)
+        scroll = QScrollArea()
+        scroll.setWidgetResizable(True)
+        scroll.setWidget(left)
+        scroll.setHorizontalScrollBarPolicy(Qt.ScrollBarPolicy.ScrollBarAlwaysOff)
+        scroll.setMinimumWidth(left.minimumSizeHint().width() + scroll.verticalScrollBar().sizeHint().width() + 6)
+        self.pareto = ParetoPlot()
+        self.defects = DefectsTable()
+        self.docks = {
+            "inspection": self._dock("Inspection", scroll, Qt.DockWidgetArea.LeftDockWidgetArea),
+            "pareto": self._dock("Pareto front", self.pareto, Qt.DockWidgetArea.RightDockWidgetArea),
+            "defects": self._dock("Defects", self.defects, Qt.DockWidgetArea.BottomDockWidgetArea),
+        }
+        self._make_actions()
+        self._make_menus()
+        self._wire()
+        self.resize(1500, 950)
+        self.resizeDocks([self.docks["inspection"], self.docks["pareto"]], [370, 440], Qt.Orientation.Horizontal)
+        self.resizeDocks([self.docks["defects"]], [230], Qt.Orientation.Vertical)
+        geo = self.store.value("window/geometry")
+        if geo is not None:
+            self.restoreGeometry(geo)
+        self.statusBar().showMessage("Open a CAD and a SCAN (File menu, toolbar or drag and drop), "
+                                     "or Help > Open demo case")
+        self._update_actions()
+
+    def _dock(self, title: str, widget: QWidget, area: Qt.DockWidgetArea) -> QDockWidget:
+        d = QDockWidget(title, self)
+        d.setObjectName(f"dock_{title.replace(' ', '_').lower()}")
+        d.setWidget(widget)
+        self.addDockWidget(area, d)
+        return d
+
+    # ------------------------------------------------------------------ actions and menus
+    def _action(self, text: str, slot, shortcut=None, tip: str = "", icon=None) -> QAction:
+        a = QAction(text, self)
+        if shortcut is not None:
+            a.setShortcut(QKeySequence(shortcut))
+        if tip:
+            a.setToolTip(tip)
+            a.setStatusTip(tip)
+        if icon is not None:
+            a.setIcon(self.style().standardIcon(icon))
+        a.triggered.connect(lambda _=False: slot())
+        return a
+
+    def _make_actions(self) -> None:
+        sp = QStyle.StandardPixmap
+        c = self.controller
+        self.actions = {
+            "open_cad": self._action("Open &CAD...", lambda: self.ask_open("cad"), QKeySequence.StandardKey.Open,
+                                     "Open the nominal CAD mesh", sp.SP_DialogOpenButton),
+            "open_scan": self._action("Open &SCAN...", lambda: self.ask_open("scan"), "Ctrl+Shift+O",
+                                      "Open the free-state scan mesh", sp.SP_FileDialogStart),
+            "open_session": self._action("Open session...", self.ask_open_session, None,
+                                         "Reopen a saved inspection folder without recomputing"),
+            "save_session": self._action("Save session...", self.ask_save_session, QKeySequence.StandardKey.Save,
+                                         "Save the inspection (registered.ply, result.json, members.npz) to a "
+                                         "folder", sp.SP_DialogSaveButton),
+            "export_mesh": self._action("Export registered mesh...", self.ask_export_mesh, None,
+                                        "Write the registered scan as PLY (with deviation and strain) or STL"),
+            "export_json": self._action("Export result.json...", self.ask_export_json, None,
+                                        "Write the inspection's result document (JSON, mm)"),
+            "export_report": self._action("Export report...", self.ask_export_report, None,
+                                          "Write the inspection report (PDF, HTML, CSV) to a folder"),
+            "screenshot": self._action("Save 3D screenshot...", self.ask_screenshot, "Ctrl+P",
+                                       "Save the 3D view as a PNG image", sp.SP_DesktopIcon),
+            "quit": self._action("&Quit", self.close, QKeySequence.StandardKey.Quit),
+            "run": self._action("&Run inspection", self.run, "F5", "Start the inspection with the shown settings",
+                                sp.SP_MediaPlay),
+            "cancel": self._action("&Cancel", c.cancel_run, "Esc", "Stop the search, keep what was computed",
+                                   sp.SP_MediaStop),
+            "accept": self._action("&Accept recommended", c.accept_recommended, "Ctrl+R",
+                                   "Show the search's recommended member again", sp.SP_DialogApplyButton),
+            "defaults": self._action("Reset settings to defaults", self.settings_panel.reset_defaults),
+            "top": self._action("Top view", self.scene.view_top, "Ctrl+1"),
+            "iso": self._action("Isometric view", self.scene.view_iso, "Ctrl+2"),
+            "reset_camera": self._action("Reset camera", self.scene.reset_camera, "Ctrl+0"),
+            "demo": self._action("Open &demo case", c.open_demo, None, "Open the bundled demo CAD and SCAN"),
+            "about": self._action("About BOFR Inspect", self.about),
+        }
+        if not c.report_available():
+            self.actions["export_report"].setToolTip("The report renderer (bofr_report) is not installed in "
+                                                     "this version")
+        if not c.session_reopen_available():
+            self.actions["open_session"].setToolTip("This core cannot reopen sessions yet "
+                                                    "(bofr_core.pipeline.load_inspection is missing)")
+
+    def _make_menus(self) -> None:
+        a, mb = self.actions, self.menuBar()
+        f = mb.addMenu("&File")
+        for k in ("open_cad", "open_scan"):
+            f.addAction(a[k])
+        self.recent_menu = f.addMenu("Open &recent")
+        f.addSeparator()
+        for k in ("open_session", "save_session"):
+            f.addAction(a[k])
+        f.addSeparator()
+        for k in ("export_mesh", "export_json", "export_report", "screenshot"):
+            f.addAction(a[k])
+        f.addSeparator()
+        f.addAction(a["quit"])
+        r = mb.addMenu("&Run")
+        for k in ("run", "cancel", "accept", "defaults"):
+            r.addAction(a[k])
+        v = mb.addMenu("&View")
+        for k in ("top", "iso", "reset_camera"):
+            v.addAction(a[k])
+        v.addSeparator()
+        for d in self.docks.values():
+            v.addAction(d.toggleViewAction())
+        h = mb.addMenu("&Help")
+        h.addAction(a["demo"])
+        h.addAction(a["about"])
+        tb = self.addToolBar("Main")
+        tb.setObjectName("toolbar_main")
+        for k in ("open_cad", "open_scan", "run", "cancel", "accept", "save_session", "screenshot"):
+            tb.addAction(a[k])
+        self._fill_recent()
+
+    def _fill_recent(self) -> None:
+        self.recent_menu.clear()
+        items = self.controller.recent_files()
+        for p in items:
+            act = self.recent_menu.addAction(p)
+            act.triggered.connect(lambda _=False, p=p: self.open_path(Path(p)))
+        self.recent_menu.setEnabled(bool(items))
+
+    # ------------------------------------------------------------------ wiring
+    def _wire(self) -> None:
+        c = self.controller
+        c.inputChanged.connect(self._on_input)
+        c.inputCleared.connect(self._on_cleared)
+        c.busyChanged.connect(lambda _: self._update_actions())
+        c.runStarted.connect(self._on_run_started)
+        c.runProgress.connect(self.run_panel.progressed)
+        c.evaluationAdded.connect(self.pareto.add_evaluation)
+        c.runEnded.connect(self.run_panel.ended)
+        c.runEnded.connect(lambda _: self._update_actions())
+        c.inspectionReady.connect(self._on_inspection)
+        c.memberChanged.connect(self._on_member)
+        c.recentChanged.connect(self._fill_recent)
+        c.error.connect(self.show_error)
+        c.status.connect(lambda s: self.statusBar().showMessage(s))
+        self.pareto.memberSelected.connect(c.select_member)
+        self.pareto.acceptRecommended.connect(c.accept_recommended)
+        self.defects.locationRequested.connect(self.scene.focus_on)
+        self.run_panel.runRequested.connect(self.run)
+        self.run_panel.cancelRequested.connect(c.cancel_run)
+        for box in self.inputs.boxes.values():
+            box.openRequested.connect(self.ask_open)
+            box.fileDropped.connect(lambda role, p: self.controller.open_input(role, p))
+
+    def _on_input(self, role: str, mesh, info) -> None:
+        self.inputs.boxes[role].show_input(mesh, info)
+        self.scene.set_mesh(role, mesh)
+        self._update_actions()
+
+    def _on_cleared(self) -> None:
+        self.scene.clear_member()
+        self.defects.clear()
+        self.pareto.start(self.settings_panel.current_method())
+
+    def _on_run_started(self, total: int, method: str) -> None:
+        from .settings_panel import registrar_parameters
+
+        self.pareto.start(method, total, [p.name for p in registrar_parameters(method) or ()])
+        self.run_panel.started(total, method)
+        self.defects.clear()
+        self._update_actions()
+
+    def _on_inspection(self, insp) -> None:
+        s = insp.search
+        self.pareto.set_result([e.to_dict() for e in s.evaluations], s.pareto, insp.selected,
+                               self.controller.recommended, insp.settings.method,
+                               [p["name"] for p in getattr(s, "parameters", None) or [] if "name" in p])
+        self.setWindowTitle(f"{TITLE} - {insp.scan_info.name} against {insp.cad_info.name}")
+        self._update_actions()
+
+    def _on_member(self, mv) -> None:
+        self.scene.show_member(mv)
+        self.defects.set_report(mv.defects, mv.tolerance)
+        self.pareto.set_selected(mv.index)
+        self.statusBar().showMessage(mv.summary)
+        self._update_actions()
+
+    def _update_actions(self) -> None:
+        c, a = self.controller, self.actions
+        has = c.inspection is not None and not c.busy
+        a["run"].setEnabled(c.can_run())
+        self.run_panel.run_button.setEnabled(c.can_run())
+        a["cancel"].setEnabled(c.running)
+        self.run_panel.cancel_button.setEnabled(c.running)
+        a["accept"].setEnabled(has and c.recommended is not None and c.inspection.selected != c.recommended)
+        for k in ("save_session", "export_mesh", "export_json"):
+            a[k].setEnabled(has)
+        a["export_report"].setEnabled(has and c.report_available())
+        a["open_session"].setEnabled(c.session_reopen_available() and not c.busy)
+        for k in ("open_cad", "open_scan", "demo"):
+            a[k].setEnabled(not c.running)
+        self.settings_panel.setEnabled(not c.running)
+
+    # ------------------------------------------------------------------ commands
+    def run(self) -> None:
+        self.settings_panel.save(self.store)
+        self.controller.start_run(self.settings_panel.settings())
+
+    def open_path(self, path: Path) -> None:
+        """Open a recent or dropped file (as CAD or SCAN) or session folder."""
+        if path.is_dir():
+            self.controller.open_session(path)
+            return
+        empty = [r for r in ("cad", "scan") if self.controller.meshes[r] is None]
+        self.controller.open_input(role_for(path, empty), path)
+
+    def _last_dir(self) -> str:
+        return str(self.store.value("paths/last_dir", str(Path.home())))
+
+    def _remember_dir(self, p: str) -> None:
+        self.store.setValue("paths/last_dir", str(Path(p).parent if Path(p).is_file() else Path(p)))
+
+    def ask_open(self, role: str) -> None:
+        p, _ = QFileDialog.getOpenFileName(self, f"Open the {role.upper()}", self._last_dir(), MESH_FILTER)
+        if p:
+            self._remember_dir(p)
+            self.controller.open_input(role, p)
+
+    def ask_open_session(self) -> None:
+        d = QFileDialog.getExistingDirectory(self, "Open an inspection session folder", self._last_dir())
+        if d:
+            self._remember_dir(d)
+            self.controller.open_session(d)
+
+    def ask_save_session(self) -> None:
+        d = QFileDialog.getExistingDirectory(self, "Save the inspection session to a folder", self._last_dir())
+        if d:
+            self._remember_dir(d)
+            self.controller.save_session(d)
+
+    def ask_export_mesh(self) -> None:
+        p, _ = QFileDialog.getSaveFileName(self, "Export the registered scan", str(Path(self._last_dir()) /
+                                           "registered.ply"), "PLY with results (*.ply);;STL (*.stl)")
+        if p:
+            self.controller.export("registered", p)
+
+    def ask_export_json(self) -> None:
+        p, _ = QFileDialog.getSaveFileName(self, "Export result.json", str(Path(self._last_dir()) / "result.json"),
+                                           "JSON (*.json)")
+        if p:
+            self.controller.export("result", p)
+
+    def ask_export_report(self) -> None:
+        d = QFileDialog.getExistingDirectory(self, "Write the report to a folder", self._last_dir())
+        if d:
+            self.controller.export("report", d)
+
+    def ask_screenshot(self) -> None:
+        p, _ = QFileDialog.getSaveFileName(self, "Save the 3D view", str(Path(self._last_dir()) / "view.png"),
+                                           "PNG (*.png)")
+        if p:
+            self.scene.screenshot(p if p.lower().endswith(".png") else p + ".png")
+            self.statusBar().showMessage(f"wrote {p}")
+
+    def show_error(self, title: str, message: str) -> None:
+        QMessageBox.critical(self, title, message)
+
+    def about(self) -> None:
+        QMessageBox.about(self, "About BOFR Inspect",
+                          f"<b>BOFR Inspect {__version__}</b><p>Fixtureless inspection of compliant parts by "
+                          "bi-objective flexible registration (BOFR-2). Units are millimetres.</p>")
+
+    # ------------------------------------------------------------------ drag and drop, close
+    def dragEnterEvent(self, event: QDragEnterEvent) -> None:  # noqa: N802 (Qt)
+        if dropped_paths(event):
+            event.acceptProposedAction()
+
+    def dropEvent(self, event: QDropEvent) -> None:  # noqa: N802 (Qt)
+        paths = dropped_paths(event)
+        dirs = [p for p in paths if p.is_dir()]
+        if dirs:
+            self.controller.open_session(dirs[0])
+        files = [p for p in paths if p.is_file()][:2]
+        if len(files) == 2 and name_hint(files[0]) is None and name_hint(files[1]) is None:
+            self.controller.open_input("cad", files[0])  # two anonymous files: CAD then SCAN
+            self.controller.open_input("scan", files[1])
+        else:
+            for p in files:
+                self.open_path(p)
+        event.acceptProposedAction()
+
+    def closeEvent(self, event: QCloseEvent) -> None:  # noqa: N802 (Qt)
+        if self._closed:
+            super().closeEvent(event)
+            return
+        self._closed = True
+        self.settings_panel.save(self.store)
+        self.store.setValue("window/geometry", self.saveGeometry())
+        self.pareto.shutdown()
+        self.controller.shutdown()
+        self.scene.close_plotter()
+        super().closeEvent(event)
