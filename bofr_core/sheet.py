@@ -8,8 +8,8 @@ bending is (nearly) free, in-plane stretch is expensive. It deforms the
 .. math::
 
     E(x) = \mu \sum_t A_t \lVert S_t(x) - I \rVert_F^2
-         + L_b^4 \sum_e w_e (\theta_e(x) - \bar\theta_e)^2
-         + \sum_i a_i\, \rho_{s}\big(n_i \cdot (x_i - c_i)\big)
+         + L_b^4 \sum_e w_e (\theta_e(x) - \theta^*_e)^2
+         + \sum_i a_i\, w_i \big(n_i \cdot (x_i - c_i)\big)^2
          + \beta \sum_{i \in \partial} \ell_i\, \rho_{s_b}\big(m_i \cdot (x_i - b_i)\big)
 
 * **Membrane** (``stiffness`` = :math:`\mu`, mm^2). Each scan triangle ``t``
@@ -25,16 +25,24 @@ bending is (nearly) free, in-plane stretch is expensive. It deforms the
   resolution. A strain ``e`` costs per unit area as much as a distance
   ``sqrt(mu) * e`` off the CAD.
 * **Bending** (fixed, not searched). Discrete-shell energy of every interior
-  edge ``e``: change of its dihedral angle from the rest shape, weighted by
+  edge ``e``: change of its dihedral angle, weighted by
   ``w_e = 3 |e|^2 / (A_1 + A_2)`` (an integral of the squared change of
   curvature), times ``L_b^4`` with the bending length ``L_b`` = one scan edge
-  length by default. Its cost falls with the fourth power of the wavelength:
-  the smooth sag (hundreds of mm) is free in practice, mesh-scale wiggles and
-  the few-cm curvature of a dent are not. It keeps dents (flattening one
-  changes its curvature by ~10x the sag's) and the scanner noise (the
-  registration does not iron the scan flat). Side effect: where the
-  free-state curvature is largest *at an edge* (a cantilever's clamp) the
-  edge keeps a little of it over ~``L_b`` (tens of um).
+  length by default. The change is counted from a *target*
+  :math:`\theta^*_e`: the rest dihedrals carried by the smooth part of the
+  current displacement, ``theta(rest + K (x - rest))`` with ``K`` a local
+  quadratic regression over ``smooth_radius`` (8 scan edges by default;
+  :func:`_local_quadratic_smoother`), refreshed after every accepted step
+  like the robust weights. So a deformation that is locally quadratic over
+  that radius -- the sag, up to the free edges and the supports -- costs no
+  bending at all, while what does not fit it (a dent being ironed, mesh-scale
+  wiggles, the scanner noise) costs as a bent shell: the registration keeps
+  the dents and the noise and does not iron the scan flat. Measured why
+  (benchmarks/accuracy.py, case A2): counted from the rest shape itself, the
+  bending of undoing the sag pushed back where the sag's curvature changes
+  abruptly -- along the support lines (+15 um) and where they meet a free
+  edge that is not square to the bend (-98 um): fit p95 30 um against 25 um
+  of noise, and any tighter robust scale let those edges curl further.
 * **Surface** (weight 1, the reference). Point-to-plane distance of every
   vertex ``x_i`` to its exact closest point ``c_i`` on the CAD triangles,
   along the normal ``n_i`` of that CAD triangle, times the vertex's rest
@@ -49,14 +57,22 @@ bending is (nearly) free, in-plane stretch is expensive. It deforms the
   left to the surface term. It is a weak, in-plane positioning term: a
   boundary residual costs as much as the same distance off the surface on a
   strip of width ``beta`` along the contour.
-* **Robust weights** :math:`\rho_s(r) = s^2 \log(1 + r^2/s^2)` (Cauchy). A
-  real defect (dent, shifted hole, contour offset) is a residual large
-  compared to the fit and is down-weighted instead of pulled in. The scales
-  follow the residuals (``2 x`` their 90th percentile for the surface, ``2 x``
-  their median for the boundary) and are floored (``surface_floor`` /
-  ``boundary_floor``, tied to the scanner noise): far from the answer every
-  residual counts (continuation from a wide basin), near it only the noise
-  does. Scales never increase within one registration.
+* **Robust weights.** A real defect (dent, shifted hole, contour offset) is a
+  residual large compared to the fit and is down-weighted instead of pulled
+  in. Surface: iteratively reweighted least squares with the Cauchy weight
+  :math:`w_i = 1 / (1 + \bar r_i^2 / s^2)` of the *ring-averaged* residual
+  :math:`\bar r_i` (area-weighted mean over the vertex and its neighbours),
+  frozen during each step. Averaging shrinks the noise (~2.6x) but not a
+  dent, whose flanks -- residuals of a few noise levels, indistinguishable
+  from noise one vertex at a time -- are then down-weighted too; weighting
+  each vertex by its own residual pulled A2's 300 um pit 65 um toward the
+  CAD (SAE 62 um). Boundary: Cauchy :math:`\rho_s(r) = s^2 \log(1 + r^2/s^2)`.
+  The scales follow the residuals (``2 x`` the 90th percentile of
+  :math:`|\bar r|` for the surface, ``2 x`` the median for the boundary) and
+  are floored (``surface_floor`` / ``boundary_floor``, tied to the scanner
+  noise): far from the answer every residual counts (continuation from a
+  wide basin), near it only the noise does. Scales never increase within one
+  registration.
 
 Solver
 ------
@@ -73,9 +89,10 @@ membrane is stiff. What the linear model does not know is that mesh-scale
 out-of-plane wiggles are *not* free (their membrane cost is quartic); the
 damping therefore has the shape of the bending matrix (plus a little
 identity), which damps those wiggles and leaves rigid motions, in-plane
-sliding and smooth bending alone. Closest points and robust weights are
-refreshed every iteration (IRLS); a step is accepted only if it lowers the
-true energy with fresh closest points. Closest CAD points are tracked from
+sliding and smooth bending alone. Closest points, robust weights and the
+bending target are refreshed after every accepted step (IRLS); a step is
+accepted only if it lowers the energy (at those weights and that target) with
+fresh closest points. Closest CAD points are tracked from
 the previous iteration's triangles and re-queried exactly only where a point
 may have left its triangle (:class:`_FaceTracker`, bit-identical answers).
 
@@ -109,15 +126,21 @@ from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery, closest_point_on_triangles
 from .registrar import Parameter, RegistrationOutput
 
-# Bounds, measured on the virtual cases (benchmarks/accuracy.py): below 1e3
-# the boundary term pulls contour and hole defects in; above about 1e6 the
-# search's low-strain members start to iron out dents (case B lost 114 um of a
-# 450 um dent at 1e9 and 107 um at 1e7, 28 um with the bound at 1e6).
+# Bounds, measured on the virtual cases (single registrations scored as in
+# benchmarks/accuracy.py). Below a few 1e3 the boundary term pulls contour
+# zones and holes in (boundary = 10, the top of its range: worst one 58-90 um
+# at 1e3 on A1, A2 and C; 22-42 um at 3e3 on every case). Above 1e5 (boundary
+# = 5) the membrane reshapes dents:
+# bending a non-developable dent with the sheet strains it by about height x
+# curvature change (~1e-4 on A2), which a stiffer membrane refuses by changing
+# the dent's depth instead, now that the surface term no longer pulls the dent
+# (peak of A2's 300 um pit off by 6 um at 1e5, 20 um at 2e5, 90 um at 5e5; of
+# B's 450 um bump by 17 um at 1e5, 39 um at 3e5).
 STIFFNESS = Parameter(
     name="stiffness",
-    lower=1.0e3,
-    upper=1.0e6,
-    initial=1.0e5,
+    lower=3.0e3,
+    upper=1.0e5,
+    initial=1.0e4,
     log=True,
     doc="In-plane membrane stiffness relative to the surface pull, mm^2: "
     "a strain e costs as much as a distance sqrt(stiffness)*e off the CAD",
@@ -283,6 +306,63 @@ def _dihedral(x: np.ndarray, flaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return theta, np.concatenate([gi, gj, gk, gl], axis=1)
 
 
+def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: float,
+                              chunk: int = 2048) -> sp.csr_matrix:
+    """Linear smoother reproducing every locally quadratic field (local quadratic regression).
+
+    Row ``i`` gives the value at point ``i`` of the weighted least-squares
+    quadratic ``c0 + c1 a + c2 b + c3 a^2 + c4 ab + c5 b^2`` fitted to the
+    values at the points within ``radius``, ``(a, b)`` their offsets in the
+    tangent plane of ``normals[i]``, tricube weights ``(1 - (r/radius)^3)^3``.
+    Quadratic (hence constant, linear and rigidly moved) fields are reproduced
+    exactly, up to a free edge too (a plain weighted mean would not).
+
+    Parameters
+    ----------
+    points : ndarray, shape (n, 3)
+    normals : ndarray, shape (n, 3)
+        Unit normals (the tangent planes of the fits).
+    radius : float
+        Window radius, mm.
+    chunk : int
+        Points processed at a time (bounds the memory).
+
+    Returns
+    -------
+    scipy.sparse.csr_matrix, shape (n, n)
+    """
+    n = len(points)
+    tree = cKDTree(points)
+    rows, cols, vals = [], [], []
+    # Tangent frames: the global axis least aligned with the normal, projected.
+    ax = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
+    t1 = ax - np.einsum("ij,ij->i", ax, normals)[:, None] * normals
+    t1 /= np.linalg.norm(t1, axis=1)[:, None]
+    t2 = np.cross(normals, t1)
+    for start in range(0, n, chunk):
+        idx = np.arange(start, min(n, start + chunk))
+        nb = tree.query_ball_point(points[idx], radius)
+        cnt = np.array([len(a) for a in nb], dtype=np.int64)
+        i = np.repeat(idx, cnt)
+        j = np.concatenate([np.asarray(a, dtype=np.int64) for a in nb])
+        d = points[j] - points[i]
+        a = np.einsum("ij,ij->i", d, t1[i]) / radius
+        b = np.einsum("ij,ij->i", d, t2[i]) / radius
+        wt = (1.0 - np.minimum(a * a + b * b, 1.0) ** 1.5) ** 3
+        X = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)  # (pairs, 6)
+        loc = i - start
+        A = np.empty((len(idx), 6, 6))
+        for r in range(6):
+            for c in range(r, 6):
+                A[:, r, c] = A[:, c, r] = np.bincount(loc, wt * X[:, r] * X[:, c], len(idx))
+        A += 1e-9 * np.eye(6)  # a few points or a straight row: still solvable
+        g = np.linalg.solve(A, np.broadcast_to(np.eye(6)[0], (len(idx), 6))[..., None])[..., 0]
+        rows.append(i)
+        cols.append(j)
+        vals.append(wt * np.einsum("pk,pk->p", X, g[loc]))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+
+
 def _gm_energy(r: np.ndarray, s: float) -> np.ndarray:
     """Geman-McClure ``s^2 r^2 / (s^2 + r^2)``: ~ ``r^2`` for small residuals, bounded by ``s^2``."""
     r2 = r * r
@@ -428,8 +508,10 @@ class SheetRegistrar:
         Scanner noise at 95 %, mm (default 0.025, the paper's MetraScan). Sets
         the floors of the robust scales.
     surface_floor : float or None
-        Smallest scale of the surface term's robust weights, mm (default
-        ``2 * noise``): residuals well above it (dents) are down-weighted.
+        Smallest scale of the surface term's robust weights, mm, on the
+        ring-averaged residuals (default ``0.6 * noise``: 1.5 times the 95 %
+        level of the noise averaged over a ring of ~7 vertices); averaged
+        residuals well above it (dents) are down-weighted.
     boundary_floor : float or None
         Smallest scale of the boundary term's robust weights, mm (default
         ``4 * noise``).
@@ -457,11 +539,17 @@ class SheetRegistrar:
         median edge length.
     bending_spacings : float
         Default bending length in scan edge lengths.
+    smooth_radius : float or None
+        Radius of the local quadratic regression whose deformations the
+        bending leaves free, mm (see the module docstring). Default
+        ``smooth_spacings`` times the scan's median edge length.
+    smooth_spacings : float
+        Default smooth radius in scan edge lengths (at least 3).
     surface_factor : float
-        The surface scale is this times the 90th percentile of the residuals
-        (floored by ``surface_floor``).
+        The surface scale is this times the 90th percentile of the
+        ring-averaged residuals (floored by ``surface_floor``).
     robust : str
-        Estimator of the surface term: ``"cauchy"`` (default) or the
+        Weight function of the surface term: ``"cauchy"`` (default) or the
         redescending ``"geman-mcclure"``. The boundary term is always Cauchy.
     """
 
@@ -475,13 +563,15 @@ class SheetRegistrar:
         surface_floor: Optional[float] = None,
         boundary_floor: Optional[float] = None,
         max_iterations: int = 40,
-        step_tol: float = 3e-4,
+        step_tol: float = 1e-3,
         energy_tol: float = 1e-5,
         damping: float = 1e-2,
         initial_damping: float = 1.0,
         isotropic_damping: float = 1e-2,
         bending_length: Optional[float] = None,
         bending_spacings: float = 1.0,
+        smooth_radius: Optional[float] = None,
+        smooth_spacings: float = 8.0,
         surface_factor: float = 2.0,
         robust: str = "cauchy",
     ) -> None:
@@ -489,7 +579,7 @@ class SheetRegistrar:
             raise InputError(f"sheet registrar: noise must be a positive number of mm, got {noise!r}")
         self.name = name
         self.noise = float(noise)
-        self.surface_floor = float(2.0 * noise if surface_floor is None else surface_floor)
+        self.surface_floor = float(0.6 * noise if surface_floor is None else surface_floor)
         self.boundary_floor = float(4.0 * noise if boundary_floor is None else boundary_floor)
         self.max_iterations = int(max_iterations)
         self.step_tol = float(step_tol)
@@ -499,11 +589,12 @@ class SheetRegistrar:
         self._iso_damping = float(isotropic_damping)
         self.bending_length = bending_length
         self.bending_spacings = float(bending_spacings)
+        self.smooth_radius = smooth_radius
+        self.smooth_spacings = float(smooth_spacings)
         self.surface_factor = float(surface_factor)
         if robust not in ("cauchy", "geman-mcclure"):
             raise InputError(f"sheet registrar: robust must be 'cauchy' or 'geman-mcclure', got {robust!r}")
         self.robust = robust
-        self._rho = _cauchy_energy if robust == "cauchy" else _gm_energy
         self._w = _cauchy_weight if robust == "cauchy" else _gm_weight
         self._prepared = False
 
@@ -628,6 +719,13 @@ class SheetRegistrar:
         self.bending_length_mm = (self.bending_spacings * spacing if self.bending_length is None
                                   else float(self.bending_length))
         self._kb = self.bending_length_mm ** 4
+        self._theta_target = self._theta_rest
+        # Smooth part of a displacement (bending target) and ring means of residuals (robust weights).
+        self.smooth_radius_mm = (max(self.smooth_spacings, 3.0) * spacing if self.smooth_radius is None
+                                 else float(self.smooth_radius))
+        self._smoother = _local_quadratic_smoother(p, scan.vertex_normals(), self.smooth_radius_mm)
+        ring = (scan.adjacency + sp.identity(n, format="csr")).tocsr() @ sp.diags(self._vertex_area)
+        self._ring_mean = (sp.diags(1.0 / np.asarray(ring.sum(axis=1)).ravel()) @ ring).tocsr()
 
         # Sparse pattern of the Gauss-Newton matrix (fixed), in a fill-reducing order.
         tri_dof = (3 * f[:, :, None] + np.arange(3)).reshape(-1, 9)  # (m, 9)
@@ -672,7 +770,8 @@ class SheetRegistrar:
         return np.asarray(lu.perm_c, dtype=np.int64).argsort()
 
     # ------------------------------------------------------------------ pieces
-    def _state(self, x: np.ndarray, prev: Any, mu: float, beta: float, s: float, sb: float) -> "_State":
+    def _state(self, x: np.ndarray, prev: Any, mu: float, beta: float, w: Optional[np.ndarray],
+               sb: float) -> "_State":
         """Membrane and data residuals at ``x``.
 
         ``prev`` (a :class:`_State` or an array of CAD face indices) gives each
@@ -701,23 +800,36 @@ class SheetRegistrar:
             db = np.zeros(0)
         data = _Data(d, nrm, cp, face, db, m, bp)
         st = _State(x, R, S, en, theta, dtheta, data, _Terms(0.0, 0.0, 0.0, 0.0))
-        st.terms = self._terms(st, mu, beta, s, sb)
+        st.terms = self._terms(st, mu, beta, w, sb)
         return st
 
-    def _terms(self, st: "_State", mu: float, beta: float, s: float, sb: float) -> _Terms:
+    def _terms(self, st: "_State", mu: float, beta: float, w: Optional[np.ndarray], sb: float) -> _Terms:
         data = st.data
-        dth = st.theta - self._theta_rest
+        dth = st.theta - self._theta_target
+        aw = self._vertex_area if w is None else self._vertex_area * w
         return _Terms(
             membrane=float(mu * st.en.sum()),
             bending=float(self._kb * np.dot(self._flap_w, dth * dth)),
-            surface=float(np.dot(self._vertex_area, self._rho(data.d, s))),
+            surface=float(np.dot(aw, data.d * data.d)),
             boundary=float(beta * np.dot(self._bnd_len, _cauchy_energy(data.db, sb))) if data.db.size else 0.0,
         )
 
     def _scales(self, data: _Data) -> tuple[float, float]:
-        s = max(self.surface_factor * float(np.percentile(np.abs(data.d), 90)), self.surface_floor)
+        """Robust scales: surface (of the ring-averaged residuals) and boundary, mm."""
+        rbar = self._ring_mean @ data.d
+        s = max(self.surface_factor * float(np.percentile(np.abs(rbar), 90)), self.surface_floor)
         sb = max(2.0 * float(np.median(np.abs(data.db))), self.boundary_floor) if data.db.size else self.boundary_floor
         return s, sb
+
+    def _surface_weights(self, data: _Data, s: float) -> np.ndarray:
+        """Robust weights (n,) of the surface term from the ring-averaged residuals (see the module docstring)."""
+        return self._w(self._ring_mean @ data.d, s)
+
+    def _smooth_target(self, x: np.ndarray) -> np.ndarray:
+        """Bending target (e,): the rest dihedrals carried by the smooth part of the displacement ``x - rest``."""
+        rest = self.scan.vertices
+        theta, _ = _dihedral(rest + self._smoother @ (x - rest), self._flaps)
+        return theta
 
     def _strain_rows(self, st: "_State") -> tuple[np.ndarray, np.ndarray]:
         """Linearised membrane strain rows ``(e11, e22, sqrt2 e12)`` (m, 3, 9) and their values (m, 3)."""
@@ -732,23 +844,23 @@ class SheetRegistrar:
         r0 = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
         return B.reshape(-1, 3, 9), r0
 
-    def _gradient(self, st: "_State", mu: float, beta: float, s: float, sb: float) -> np.ndarray:
+    def _gradient(self, st: "_State", mu: float, beta: float, w: np.ndarray, sb: float) -> np.ndarray:
         """Half the energy gradient, shape (n, 3) (the Gauss-Newton right-hand side)."""
         n = self.scan.n_vertices
         B, r0 = self._strain_rows(st)
         gt = np.einsum("m,mri,mr->mi", mu * self._tri_area, B, r0)
-        gb = (self._kb * self._flap_w * (st.theta - self._theta_rest))[:, None] * st.dtheta
+        gb = (self._kb * self._flap_w * (st.theta - self._theta_target))[:, None] * st.dtheta
         grad = (np.bincount(self._tri_dof.ravel(), gt.ravel(), 3 * n)
                 + np.bincount(self._flap_dof.ravel(), gb.ravel(), 3 * n)).reshape(n, 3)
         data = st.data
-        ws = self._vertex_area * self._w(data.d, s)
+        ws = self._vertex_area * w
         grad += (ws * data.d)[:, None] * data.normal
         if data.db.size:
             wb = beta * self._bnd_len * _cauchy_weight(data.db, sb)
             grad[self._bnd] += (wb * data.db)[:, None] * data.m
         return grad
 
-    def _factor(self, st: "_State", mu: float, beta: float, s: float, sb: float, damping: float) -> Any:
+    def _factor(self, st: "_State", mu: float, beta: float, w: np.ndarray, sb: float, damping: float) -> Any:
         """Factorise the damped Gauss-Newton matrix at ``st`` (permuted dof order).
 
         The damping is ``damping * (eps M + l^4 K_h)``: ``M`` the vertex areas,
@@ -764,7 +876,7 @@ class SheetRegistrar:
         K = np.einsum("m,mri,mrj->mij", mu * self._tri_area, B, B)
         data = st.data
         # Surface: w a (n n^T) per vertex; boundary: beta w l (m m^T).
-        ws = self._vertex_area * self._w(data.d, s)
+        ws = self._vertex_area * w
         blocks = ws[:, None, None] * np.einsum("ij,ik->ijk", data.normal, data.normal)
         if data.db.size:
             wb = beta * self._bnd_len * _cauchy_weight(data.db, sb)
@@ -863,9 +975,11 @@ class SheetRegistrar:
         t_start = time.perf_counter()
         check(cancel)
         # Closest CAD triangles of the previous registration seed the tracker (it checks them).
-        st = self._state(x, self._last_faces, mu, beta, 1.0, 1.0)
+        self._theta_target = self._smooth_target(x)
+        st = self._state(x, self._last_faces, mu, beta, None, 1.0)
         s, sb = self._scales(st.data)
-        st.terms = self._terms(st, mu, beta, s, sb)
+        w = self._surface_weights(st.data, s)
+        st.terms = self._terms(st, mu, beta, w, sb)
         # A cold start takes large steps along which the linear model of a stiff sheet is
         # poor: start well damped. A warm start is near its answer.
         damping = max(self.initial_damping if initial is not None else 30.0 * self.initial_damping, self.damping)
@@ -876,13 +990,13 @@ class SheetRegistrar:
         rejected = 0
         while it < self.max_iterations:
             check(cancel)
-            g = self._gradient(st, mu, beta, s, sb)
-            lu = self._factor(st, mu, beta, s, sb, damping)
+            g = self._gradient(st, mu, beta, w, sb)
+            lu = self._factor(st, mu, beta, w, sb, damping)
             n_factor += 1
             dx = self._step(lu, g)
             # Predicted decrease of the Gauss-Newton model: -2 g.dx - dx.H.dx with (H + D) dx = -g.
             pred = float(-np.dot(g.ravel(), dx.ravel()) + damping * self._damping_norm(st, dx))
-            trial = self._state(st.x + dx, st, mu, beta, s, sb)
+            trial = self._state(st.x + dx, st, mu, beta, w, sb)
             gain = st.terms.total - trial.terms.total
             ratio = gain / pred if pred > 0 else -1.0
             if not (gain > 0 and np.isfinite(trial.terms.total)):
@@ -907,7 +1021,10 @@ class SheetRegistrar:
             s_new, sb_new = min(s_new, s), min(sb_new, sb)
             settled = s_new > 0.98 * s and sb_new > 0.98 * sb
             s, sb = s_new, sb_new
-            st.terms = self._terms(st, mu, beta, s, sb)
+            # Re-linearise what the step keeps fixed: the smooth bending target and the weights.
+            self._theta_target = self._smooth_target(st.x)
+            w = self._surface_weights(st.data, s)
+            st.terms = self._terms(st, mu, beta, w, sb)
             emit(progress, Progress(
                 "sheet", it, self.max_iterations,
                 f"iteration {it}: move {1e3 * last_move:.2f} um, p95 distance "
@@ -923,13 +1040,14 @@ class SheetRegistrar:
         if not np.all(np.isfinite(x)):
             raise ConvergenceError("sheet registrar: the registration produced non-finite vertices")
         self._last_faces = st.data.face.copy()
-        info = self._info(st, mu, beta, s, sb, it, n_factor, n_solve, last_move, time.perf_counter() - t_start)
+        info = self._info(st, mu, beta, s, sb, w, it, n_factor, n_solve, last_move, time.perf_counter() - t_start)
         return RegistrationOutput(
             vertices=x.copy(), iterations=it, converged=converged, field=self._make_field(x, st.R), info=info
         )
 
     # ------------------------------------------------------------------ output
-    def _info(self, st: "_State", mu: float, beta: float, s: float, sb: float, it: int, n_factor: int,
+    def _info(self, st: "_State", mu: float, beta: float, s: float, sb: float, w: np.ndarray, it: int,
+              n_factor: int,
               n_solve: int, last_move: float, seconds: float) -> dict[str, Any]:
         data = st.data
         S = st.S
@@ -948,13 +1066,13 @@ class SheetRegistrar:
             stiffness=mu, boundary=beta,
             energy=dict(total=terms.total, membrane=terms.membrane, bending=terms.bending, surface=terms.surface,
                         boundary=terms.boundary),
-            bending_length_mm=self.bending_length_mm,
+            bending_length_mm=self.bending_length_mm, smooth_radius_mm=self.smooth_radius_mm,
             surface_scale_mm=s, boundary_scale_mm=sb,
             surface_distance_mm=dict(median=q(ad, 50), p95=q(ad, 95), max=float(ad.max()),
                                      rms=float(np.sqrt(np.mean(ad**2)))),
             boundary_distance_mm=dict(median=q(adb, 50), p95=q(adb, 95), max=float(adb.max()) if adb.size else 0.0),
             membrane_strain=dict(median=q(emax, 50), p95=q(emax, 95), max=float(emax.max()) if emax.size else 0.0),
-            downweighted_surface_fraction=float(np.mean(ad > 2.0 * s)),
+            downweighted_surface_fraction=float(np.mean(w < 0.2)),
             downweighted_boundary_fraction=float(np.mean(adb > 2.0 * sb)) if adb.size else 0.0,
             iterations=it, factorisations=n_factor, linear_solves=n_solve, last_move_mm=last_move, seconds=seconds,
         )

@@ -19,9 +19,18 @@ Everything lives on a thin sheet described in its flat parameter domain
   and on arcs at most the spacing whose chord deviates 0.02 mm from the arc
   (straight edges grade from a finely sampled arc neighbour so that no sliver
   triangles appear: every triangle has angles >= 30 deg).
-  The area bound is calibrated so the vertex counts hit the paper's Table 1.
+  The area bound is calibrated so the vertex counts hit the paper's Table 1
+  (except the curved CAD of case C, see below).
   The sheet is embedded by an *isometric* map: the identity for flat panels,
   a cylinder of radius R by arc length for the curved skin (case C).
+  A curved CAD is meshed *curvature-aware*: every flat facet lies within
+  ``CAD_CHORD_TOL_MM`` (5 um) of the cylinder. A facet whose extent across
+  the straight generators is ``w`` sags ``w^2 / (8 R)`` inside the cylinder,
+  so that extent stays below ``sqrt(8 R * 5 um)`` (7.7 mm at R = 1500 mm);
+  along the generators, which are straight, triangles are up to
+  ``CAD_MAX_ASPECT`` (15) times longer. Triangle meshes the sheet in the
+  scaled plane ``(u / h_across, v / h_along)`` (min angle 30 deg there), the
+  boundary sampled with the same metric (and the arc rule above).
 * **Manufactured part.** The same contour and holes with defects, meshed
   independently at the SCAN density:
 
@@ -62,6 +71,22 @@ Everything lives on a thin sheet described in its flat parameter domain
 * **Scanner pose.** Optional random rigid motion (seeded) applied after the
   bending; off by default; the 4x4 is recorded.
 
+Departure from the paper's Table 1 (case C)
+-------------------------------------------
+At Table 1's CAD density for C (0.15 vertices / cm^2, ~36 mm edges) an
+ordinary mesh of a cylinder of radius 1500 mm has flat facets up to ~0.1 mm
+inside it (measured: the noise-free truth was 183 um from such a CAD at the
+95th percentile, 346 um at worst; ``case.manufactured``, with its 25 um of
+noise, 187 um at the 95th percentile). That
+CAD does not represent its own nominal, which the paper assumes (assumption 2)
+and no metrology engineer would accept. C's CAD is therefore meshed
+curvature-aware (above): 2,820 vertices, 0.40 / cm^2 instead of 0.15, facets
+within 4.7 um of the cylinder (the truth's distance to it is then the noise:
+p95 25 um). Its scan keeps Table 1's 3,858 vertices (0.55 / cm^2), still
+denser than the CAD as the paper assumes (1.4x instead of 3.6x); making it
+3.6x denser again would mean ~10,000 scan vertices. The other cases (flat)
+are unchanged and keep Table 1's counts.
+
 Ground truth
 ------------
 Scan vertex ``i`` and manufactured vertex ``i`` are the same material point;
@@ -98,6 +123,8 @@ CASES: tuple[str, ...] = ("A1", "A2", "A3", "B", "C", "D")
 NOISE_95_MM = 0.025  # measurement noise, 25 um at 95 % (paper Section 3.2)
 NOISE_SIGMA_MM = NOISE_95_MM / 1.96
 CHORD_TOL_MM = 0.02  # max chord-to-arc deviation on curved contour edges
+CAD_CHORD_TOL_MM = 0.005  # max distance of a curved CAD's flat facets from the nominal surface
+CAD_MAX_ASPECT = 15.0  # curved CAD: spacing along the straight generators / across them, at most
 RAMP_MM = 10.0  # contour-zone transition length
 
 # Paper Table 1: (n_scan, n_cad, scan density, cad density [vertices / cm^2]).
@@ -794,10 +821,141 @@ def _random_pose(rng: np.random.Generator, centre: np.ndarray) -> np.ndarray:
     return T
 
 
-def _cad_mesh(design: _Design, sheet: _Sheet, bender: _Bender) -> tuple[Mesh, _Boundary, float]:
-    uv, tri, b, h = _mesh_sheet(sheet, design.n_cad)
+def _metric_boundary(sheet: _Sheet, d2: np.ndarray, hd: float, hp: float) -> _Boundary:
+    """Boundary samples for an anisotropic mesh: spacing ``hd`` along ``d2``, ``hp`` across.
+
+    A boundary piece with unit tangent ``tau`` gets the spacing
+    ``1 / sqrt((tau.d / hd)^2 + (tau.p / hp)^2)`` (unit length in the scaled
+    plane ``(uv.d / hd, uv.p / hp)``), at most the in-plane chord spacing on
+    arcs (as :meth:`_Sheet.boundary`), and straight pieces grade from their
+    neighbours' end spacings (growth 0.25 per mm) so that no sliver appears in
+    the scaled plane. Holes get at least 16 points, placed at equal steps of
+    that spacing in angle.
+    """
+    p2 = np.array([-d2[1], d2[0]])
+
+    def dens(tau: np.ndarray) -> np.ndarray:  # points per mm along the tangents (k, 2)
+        return np.sqrt((tau @ d2 / hd) ** 2 + (tau @ p2 / hp) ** 2)
+
+    def place(x: np.ndarray, spacing: np.ndarray, n_min: int = 1) -> np.ndarray:
+        w = np.concatenate([[0.0], np.cumsum(0.5 * (1 / spacing[1:] + 1 / spacing[:-1]) * np.diff(x))])
+        n = max(n_min, int(round(w[-1])))
+        return np.interp(w[-1] * np.arange(n) / n, w, x)
+
+    segs = sheet.segs
+    nseg = len(segs)
+    grids, sp = [], []
+    for sg in segs:  # spacing (mm) on a fine grid of each piece, before grading
+        x = np.linspace(0.0, sg.length, 4001)
+        q = 1.0 / dens(sg.tangent(x))
+        if sg.kind == "arc":
+            q = np.minimum(q, sg.spacing(np.inf))
+        grids.append(x)
+        sp.append(q)
+    pts, loop, seg, s, loops = [], [], [], [], []
+    for k, sg in enumerate(segs):
+        x, q = grids[k], sp[k]
+        if sg.kind == "line":
+            q = np.minimum(q, np.minimum(sp[k - 1][-1] + 0.25 * x, sp[(k + 1) % nseg][0] + 0.25 * (sg.length - x)))
+        sk = place(x, q)
+        pts.append(sheet.contour_point(k, sk))
+        loop.append(np.zeros(len(sk), int))
+        seg.append(np.full(len(sk), k))
+        s.append(sk)
+    start = sum(len(a) for a in pts)
+    loops.append((0, start))
+    for j, hs in enumerate(sheet.design.holes):
+        ang = np.linspace(0.0, 2 * np.pi, 4001)
+        q = 1.0 / (hs.radius * dens(np.c_[-np.sin(ang), np.cos(ang)]))  # spacing in radians
+        a = place(ang, q, 16)
+        pts.append(sheet.hole_point(j, a))
+        loop.append(np.full(len(a), j + 1))
+        seg.append(np.full(len(a), -1))
+        s.append(a)
+        loops.append((start, len(a)))
+        start += len(a)
+    return _Boundary(np.vstack(pts), np.concatenate(loop), np.concatenate(seg), np.concatenate(s), loops)
+
+
+def _triangulate_metric(sheet: _Sheet, d2: np.ndarray, hd: float, hp: float) -> tuple[np.ndarray, np.ndarray, _Boundary]:
+    """Triangle mesh with spacing ``hd`` along ``d2`` and ``hp`` across (quality mesh of the scaled plane)."""
+    b = _metric_boundary(sheet, d2, hd, hp)
+    p2 = np.array([-d2[1], d2[0]])
+    M = np.array([d2 / hd, p2 / hp])  # uv -> scaled plane, positive determinant: orientation kept
+    segs = []
+    for start, cnt in b.loops:
+        i = start + np.arange(cnt)
+        segs.append(np.c_[i, start + (np.arange(cnt) + 1) % cnt])
+    amax = 1.55 * np.sqrt(3.0) / 4.0  # unit spacing in the scaled plane (see _triangulate)
+    res = triangle.triangulate(dict(vertices=b.points @ M.T, segments=np.vstack(segs),
+                                    holes=np.asarray(sheet.hole_centres) @ M.T), f"pq30a{amax:.10g}YQ")
+    uv = np.linalg.solve(M, res["vertices"].T).T
+    tri = res["triangles"].astype(np.int64)
+    nb = len(b.points)
+    if len(uv) < nb or np.abs(uv[:nb] - b.points).max() > 1e-6:
+        raise RuntimeError("Triangle did not keep the boundary vertices in order")
+    uv[:nb] = b.points  # exactly on the true curves
+    e1, e2 = uv[tri[:, 1]] - uv[tri[:, 0]], uv[tri[:, 2]] - uv[tri[:, 0]]
+    flip = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] < 0
+    tri[flip] = tri[flip][:, [0, 2, 1]]
+    return uv, tri, b
+
+
+def _mesh_curved_cad(sheet: _Sheet, n_target: int, d2: np.ndarray, radius: float
+                     ) -> tuple[np.ndarray, np.ndarray, _Boundary, tuple[float, float]]:
+    """CAD mesh of a sheet curved along ``d2`` (radius ``radius``), facets within CAD_CHORD_TOL_MM.
+
+    A flat facet whose extent along the curved direction is ``w`` lies at most
+    ``w^2 / (8 R)`` inside the cylinder (linear interpolation of ``u^2 / 2R``
+    errs by the barycentric variance of ``u`` over ``2R``), so every
+    triangle's extent along ``d2`` is kept below ``w_max = sqrt(8 R
+    CAD_CHORD_TOL_MM)``. Along the straight generators the spacing is the one
+    that gives about ``n_target`` vertices, at most CAD_MAX_ASPECT times the
+    spacing across them (long slivers make every closest-point query slower);
+    when that cap binds, the count ends above ``n_target``.
+
+    Returns
+    -------
+    uv, triangles, boundary
+        As :func:`_mesh_sheet`.
+    spacings : (float, float)
+        Spacing across and along the generators, mm.
+    """
+    w_max = float(np.sqrt(8.0 * radius * CAD_CHORD_TOL_MM))
+    area = sheet.area()
+    hd = w_max / 1.6  # Triangle's triangles reach ~1.5 spacings along any direction
+    count_scale = 1.0
+    best = None
+    for _ in range(16):
+        hp = min(max(hd, count_scale * area / (np.sqrt(3.0) / 2.0 * hd * n_target)), CAD_MAX_ASPECT * hd)
+        uv, tri, b = _triangulate_metric(sheet, d2, hd, hp)
+        w = float(np.ptp((uv @ d2)[tri], axis=1).max())
+        err = len(uv) / n_target - 1.0
+        if w <= w_max and (best is None or abs(err) < abs(best[0])):
+            best = (err, uv, tri, b, (hd, hp))
+        if w <= w_max and abs(err) < 0.01:
+            break
+        count_scale *= len(uv) / n_target
+        hd *= min(1.03, 0.99 * w_max / w)  # widest facets just within the tolerance
+    if best is None:
+        raise RuntimeError("no CAD mesh within the chord tolerance")
+    _, uv, tri, b, h = best
+    return uv, tri, b, h
+
+
+def _cad_mesh(design: _Design, sheet: _Sheet, bender: _Bender) -> tuple[Mesh, _Boundary, dict]:
+    """Nominal CAD mesh, its boundary samples and how it was meshed (for ``info``)."""
+    if design.radius is None:
+        uv, tri, b, h = _mesh_sheet(sheet, design.n_cad)
+        how = dict(cad_spacing_mm=h)
+    else:
+        d2 = np.array([np.cos(np.deg2rad(bender.phi)), np.sin(np.deg2rad(bender.phi))])
+        uv, tri, b, (hd, hp) = _mesh_curved_cad(sheet, design.n_cad, d2, design.radius)
+        w = float(np.ptp((uv @ d2)[tri], axis=1).max())
+        how = dict(cad_spacing_mm=hd, cad_spacing_along_generators_mm=hp, cad_chord_tol_mm=CAD_CHORD_TOL_MM,
+                   cad_max_chord_mm=w * w / (8.0 * design.radius))
     v, _ = bender.nominal.map(uv)
-    return Mesh(v, tri, f"{design.name}_cad"), b, h
+    return Mesh(v, tri, f"{design.name}_cad"), b, how
 
 
 def _defects(st: _State) -> list[Defect]:
@@ -928,7 +1086,8 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
         One of :data:`CASES`: ``"A1"``, ``"A2"``, ``"A3"`` (same flat rounded
         480 x 350 mm panel, different defects and sag), ``"B"`` (outline with
         convex and concave arcs), ``"C"`` (cylindrical skin, R = 1500 mm,
-        995 x 712 mm developed), ``"D"`` (large flat panel, 1265 x ~800 mm).
+        995 x 712 mm developed; curvature-aware CAD, denser than Table 1's,
+        see the module docstring), ``"D"`` (large flat panel, 1265 x ~800 mm).
     seed : int
         Seed of the measurement noise (and of the pose). Same seed, same
         bit-identical case.
@@ -947,7 +1106,7 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
     man = _Sheet(design, manufactured=True)
     ext = nominal.boundary(1.0).points
     bender = _Bender(design, ext)
-    cad, cad_b, h_cad = _cad_mesh(design, nominal, bender)
+    cad, cad_b, cad_how = _cad_mesh(design, nominal, bender)
     uv, tri, b, h_scan = _mesh_sheet(man, design.n_scan)
     nb = len(b.points)
     loop = np.full(len(uv), -1)
@@ -969,7 +1128,7 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
         bend=dict(direction_deg=bender.phi, profile=design.bend.profile,
                   supports=list(design.bend.supports), curvature_scale=scale,
                   max_delta_curvature_per_mm=float(np.abs(scale * bender.m).max())),
-        scan_spacing_mm=h_scan, cad_spacing_mm=h_cad, noise_95_mm=NOISE_95_MM,
+        scan_spacing_mm=h_scan, **cad_how, noise_95_mm=NOISE_95_MM,
         paper=dict(zip(("n_scan", "n_cad", "scan_density_per_cm2", "cad_density_per_cm2"), PAPER_TABLE1[name])),
         pose_applied=bool(pose))
     case = _assemble(st, cad, name, seed, T, info)

@@ -21,7 +21,7 @@ from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken
 from bofr_core.proximity import SurfaceQuery
 from bofr_core.registrar import Parameter, Registrar
-from bofr_core.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _polar_2
+from bofr_core.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _local_quadratic_smoother, _polar_2
 
 W, H = 240.0, 160.0
 HOLE_C, HOLE_R = np.array([80.0, 90.0]), 10.0
@@ -145,6 +145,23 @@ def test_polar_and_dihedral_helpers() -> None:
     np.testing.assert_allclose(g[0], fd, atol=1e-7)
 
 
+def test_local_quadratic_smoother() -> None:
+    """Quadratic fields are reproduced exactly, up to the free edges; noise is averaged away."""
+    rng = np.random.default_rng(5)
+    m = _mesh_panel(HOLE_C, 30.0)
+    p = m.vertices
+    k = _local_quadratic_smoother(p, np.tile([0.0, 0.0, 1.0], (len(p), 1)), 40.0)
+    assert k.shape == (len(p), len(p))
+    x, y = p[:, 0], p[:, 1]
+    q = 0.3 - 0.01 * x + 0.02 * y + 1e-4 * x * x - 2e-4 * x * y + 5e-5 * y * y
+    np.testing.assert_allclose(k @ q, q, rtol=0.0, atol=1e-7)
+    noise = rng.normal(0.0, 1.0, len(p))
+    assert np.std(k @ noise) < 0.4
+    # a bump narrower than the window is mostly not "smooth"
+    bump = np.where(np.hypot(x - 150, y - 80) < 12, np.cos(np.pi * np.hypot(x - 150, y - 80) / 24) ** 2, 0.0)
+    assert (k @ bump).max() < 0.5
+
+
 def test_stays_at_rest_at_the_truth(panel: Panel, registrar: SheetRegistrar) -> None:
     out = registrar.register(DEFAULT, initial=panel.truth)
     move = out.vertices - panel.truth
@@ -163,7 +180,12 @@ def test_converges_from_the_bent_state(panel: Panel, cold) -> None:
     assert np.percentile(d, 95) < 0.1
     assert np.percentile(d[panel.away], 95) < 0.040  # fitted to the noise away from the defects
     err = np.linalg.norm(cold.vertices - panel.truth, axis=1)
-    assert np.percentile(err[panel.away], 95) < 0.040
+    assert np.percentile(err[panel.away], 95) < 0.015  # measured ~7 um (23 um with a rest-shape bending target)
+    # The free edges too: the smooth bend costs no bending there either (measured ~11 um, 34 um before).
+    edge = np.zeros(len(err), bool)
+    edge[np.concatenate(panel.scan.boundary_loops)] = True
+    off = panel.cq.signed_distance(cold.vertices)[0] - panel.truth[:, 2]
+    assert np.percentile(np.abs(off[edge & panel.away]), 95) < 0.020
     info = cold.info
     assert info["iterations"] == cold.iterations and info["surface_distance_mm"]["p95"] < 0.1
     assert set(info["energy"]) >= {"total", "membrane", "surface", "boundary"}
@@ -181,12 +203,13 @@ def test_keeps_the_bump(panel: Panel, cold) -> None:
     h_peak = panel.cq.signed_distance(cold.vertices[[panel.peak]])[0][0]
     true_peak = panel.truth[panel.peak, 2]
     # Bent at ~1e-3 / mm, the bump's own metric changes by ~4e-4 (it rides the
-    # bent normal), which an isometry-preserving registration cannot undo
-    # exactly: it keeps ~68 % of the bump here (the paper-sized cases, less
-    # curved, keep 80-95 %). Ask for 60 %.
-    assert h_peak > 0.6 * true_peak
+    # bent normal), which the membrane resists by flattening it a little: at
+    # the default stiffness it keeps ~86 % of the bump here (~75 % at the top
+    # of the stiffness range; 68 % when each vertex's own residual set its
+    # robust weight). Ask for 75 %.
+    assert h_peak > 0.75 * true_peak
     h = panel.cq.signed_distance(cold.vertices[panel.bump])[0]
-    assert np.max(np.abs(h - panel.truth[panel.bump, 2])) < 0.150
+    assert np.max(np.abs(h - panel.truth[panel.bump, 2])) < 0.100
 
 
 def test_deterministic(panel: Panel, registrar: SheetRegistrar, cold) -> None:

@@ -43,11 +43,18 @@ def test_vertex_counts_and_densities_match_paper_table1(name):
     n_scan, n_cad, d_scan, d_cad = S.PAPER_TABLE1[name]
     assert c.scan.n_vertices == c.manufactured.n_vertices == len(c.kda)
     assert abs(c.scan.n_vertices / n_scan - 1) < 0.10
-    assert abs(c.cad.n_vertices / n_cad - 1) < 0.10
     dens_scan = c.manufactured.n_vertices / (c.manufactured.area / 100.0)
     dens_cad = c.cad.n_vertices / (c.cad.area / 100.0)
     assert abs(dens_scan / d_scan - 1) < 0.10
-    assert abs(dens_cad / d_cad - 1) < 0.10
+    if c.info["flat"]:
+        assert abs(c.cad.n_vertices / n_cad - 1) < 0.10
+        assert abs(dens_cad / d_cad - 1) < 0.10
+    else:
+        # The documented departure: a curvature-aware CAD (facets within 5 um of
+        # the cylinder) needs more vertices than Table 1's, still fewer than the scan.
+        assert c.info["cad_max_chord_mm"] <= S.CAD_CHORD_TOL_MM
+        assert n_cad < c.cad.n_vertices < c.scan.n_vertices
+        assert c.info["cad_spacing_along_generators_mm"] <= S.CAD_MAX_ASPECT * c.info["cad_spacing_mm"] + 1e-9
     assert np.array_equal(c.scan.faces, c.manufactured.faces)
     # one outer contour + 3 holes, no Steiner points on the boundary
     loops = c.scan.boundary_loops
@@ -61,6 +68,38 @@ def test_vertex_counts_and_densities_match_paper_table1(name):
     assert np.degrees(np.arccos(np.clip(np.max(cos), -1, 1))) > 29.0
     limit = 5.0 if name == "D" else 2.0
     assert c.info["build_seconds"] < limit
+
+
+def _facet_samples(mesh) -> np.ndarray:
+    """Points on every CAD facet: vertices, edge midpoints and a barycentric grid, shape (k, 3)."""
+    t = mesh.vertices[mesh.faces]  # (m, 3, 3)
+    g = np.array([(i, j, 4 - i - j) for i in range(5) for j in range(5 - i)], float) / 4.0
+    return np.einsum("gk,mkd->mgd", g, t).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("name", S.CASES)
+def test_cad_mesh_represents_its_nominal_surface(name):
+    """Every CAD facet lies within ~10 um of the analytic nominal (paper assumption 2)."""
+    c = case(name)
+    p = _facet_samples(c.cad)
+    if c.info["flat"]:
+        dev = np.abs(p[:, 2])
+    else:
+        R = c.info["cylinder_radius_mm"]
+        v = c.cad.vertices
+        xm = 0.5 * (v[:, 0].min() + v[:, 0].max())  # crest at the middle, axis along y at z = -R
+        assert np.abs(np.hypot(v[:, 0] - xm, v[:, 2] + R) - R).max() < 1e-6
+        dev = np.abs(np.hypot(p[:, 0] - xm, p[:, 2] + R) - R)
+        assert dev.max() == pytest.approx(c.info["cad_max_chord_mm"], rel=0.05)
+    assert dev.max() < 0.010
+    # ... so the exact answer of a registration is on the CAD surface up to the
+    # noise (normal component: on convex contour arcs a true boundary point
+    # overhangs the CAD's chords in plane by up to CHORD_TOL_MM).
+    from bofr_core.defects import surface_deviation
+
+    m0, _ = c.noise_free()
+    clean = c.kda == 0  # dents and offset contours are meant to be off the CAD
+    assert np.abs(surface_deviation(m0.vertices[clean], c.cad).deviation).max() < 0.010
 
 
 def test_a_cases_share_the_cad_and_differ_in_defects_and_sag():
