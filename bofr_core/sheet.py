@@ -125,6 +125,7 @@ from .mesh import Mesh
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery, closest_point_on_triangles
 from .registrar import Parameter, RegistrationOutput
+from .simplify import barycentric
 
 # Bounds, measured on the virtual cases (single registrations scored as in
 # benchmarks/accuracy.py). Below a few 1e3 the boundary term pulls contour
@@ -1097,18 +1098,7 @@ class SheetRegistrar:
             cq = rq.closest(q)
             tri = f[cq.faces]
             a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
-            v0, v1, v2 = b - a, c - a, cq.points - a
-            d00 = np.einsum("ij,ij->i", v0, v0)
-            d01 = np.einsum("ij,ij->i", v0, v1)
-            d11 = np.einsum("ij,ij->i", v1, v1)
-            d20 = np.einsum("ij,ij->i", v2, v0)
-            d21 = np.einsum("ij,ij->i", v2, v1)
-            den = d00 * d11 - d01 * d01
-            okd = np.abs(den) > 1e-300
-            den = np.where(okd, den, 1.0)
-            lv = np.where(okd, (d11 * d20 - d01 * d21) / den, 0.0)
-            lw = np.where(okd, (d00 * d21 - d01 * d20) / den, 0.0)
-            lu = 1.0 - lv - lw
+            lu, lv, lw = barycentric(cq.points, a, b, c).T
             y = lu[:, None] * xr[tri[:, 0]] + lv[:, None] * xr[tri[:, 1]] + lw[:, None] * xr[tri[:, 2]]
             off = np.einsum("kij,kj->ki", Q[cq.faces], q - cq.points)
             return y + off - q
