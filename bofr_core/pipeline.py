@@ -43,9 +43,10 @@ METHODS = ("sheet", "bofr2", "bofr1")
 DEFAULT_METHOD = "sheet"
 DEFAULT_EVALS = {"sheet": 20, "bofr2": 50, "bofr1": 50}
 """Default search budget per method: the paper's 50 for CPD; 20 for the sheet
-registrar, whose two parameters are well behaved (measured on case A1: the
-20- and 50-evaluation searches give holes and contours within 21 and 27 um,
-the 50-evaluation one in 2.4x the time)."""
+registrar, whose two parameters are well behaved (measured on case A1 with
+benchmarks/accuracy.py: the 20- and 50-evaluation searches select the same
+member, stiffness 3e3 and boundary 3.98, in 13.5 and 15.9 s; on case D the 20
+evaluations take 54 s of the 90 s budget)."""
 
 
 @dataclass
