@@ -1,7 +1,7 @@
 """Speed of a whole inspection, with its breakdown
 ================================================
 
-Runs the default 50-evaluation inspection (``bofr inspect``'s pipeline) on a
+Runs the default inspection (the method's default budget, or ``--evals``) (``bofr inspect``'s pipeline) on a
 case-A-sized pair (virtual case A1: about 4,000 scan and 1,100 CAD vertices;
 ``--case D`` for the 11,000-vertex one) for the chosen method, and prints the
 wall time and where it went: I/O, alignment, registrations, criteria,
@@ -40,7 +40,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description="whole-inspection wall time and breakdown")
     ap.add_argument("--method", default="bofr2")
     ap.add_argument("--case", default="A1")
-    ap.add_argument("--evals", type=int, default=50)
+    ap.add_argument("--evals", type=int, default=None, help="budget (default: the method's, 20 sheet / 50 CPD)")
     ap.add_argument("--workers", type=int, default=2)
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
