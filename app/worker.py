@@ -225,10 +225,11 @@ def start(worker: Worker, parent: Optional[QObject] = None) -> QThread:
     thread.started.connect(worker.run)
     # direct: quit() is thread-safe, and a GUI thread blocked in wait() could not run a queued one
     worker.done.connect(thread.quit, Qt.ConnectionType.DirectConnection)
-    worker.done.connect(worker.deleteLater)
-    # The registry keeps the Python wrapper alive until the thread has really
-    # finished (dropping it earlier destroys a running QThread: abort).
-    thread.finished.connect(thread.deleteLater)
+    # No deleteLater: a C++ object deleted on the worker thread while its
+    # Python wrapper is collected on the GUI thread crashed (a race seen in
+    # tests). The registry keeps both wrappers alive until the thread has
+    # really finished; then running_threads() drops them on the GUI thread and
+    # Python deletes them there.
     _LIVE[thread] = worker
     thread.start()
     return thread
