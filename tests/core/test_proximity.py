@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from bofr_core.mesh import Mesh
 from bofr_core.proximity import SurfaceQuery, _frames, _kernel, closest_point_on_triangles
+from meshes import grid
 
 
 # ----------------------------------------------------------------------------- references
@@ -91,17 +92,6 @@ def near_and_far(rng, mesh, n_near, n_far):
     p[: n_near // 10] = mesh.vertices[f[: n_near // 10, 0]]  # exactly on corners
     far = rng.uniform(-200, 260, size=(n_far, 3))
     return np.concatenate([p, far])
-
-
-def grid(nx=6, ny=5, sx=10.0, sy=8.0, z=None):
-    x, y = np.meshgrid(np.linspace(0, sx, nx), np.linspace(0, sy, ny), indexing="ij")
-    v = np.c_[x.ravel(), y.ravel(), np.zeros(x.size) if z is None else z(x.ravel(), y.ravel())]
-    f = []
-    for i in range(nx - 1):
-        for j in range(ny - 1):
-            a, b, c, d = i * ny + j, (i + 1) * ny + j, (i + 1) * ny + j + 1, i * ny + j + 1
-            f += [[a, b, c], [a, c, d]]
-    return Mesh(v, np.array(f))
 
 
 # ----------------------------------------------------------------------------- kernel
