@@ -95,10 +95,10 @@ class CPDRegistrar:
             self._scan.vertices, self._cad_vertices, lam=lam, beta=beta, w=self.w, max_iter=self.max_iter,
             tol=self.tol, kernel=self.kernel(beta, cancel), progress=progress, cancel=cancel,
         )
-        # The run may have refined the kernel (more pivots when the regulariser
-        # weakened): keep the refined one so later evaluations start from it.
-        if res.kernel is not None and res.kernel.matches(self._moving_normalised, beta):
-            self._kernels[beta] = res.kernel
+        # The run may have refined its copy of the kernel; the cache keeps the
+        # base factorisation on purpose, so that every evaluation's result
+        # depends only on its own (lam, beta), not on which evaluations ran
+        # before it in the same worker process (serial == parallel).
         return RegistrationOutput(
             vertices=res.vertices, iterations=res.iterations, converged=res.converged, field=res.field,
             info={"sigma2": res.sigma2, "kernel_rank": res.kernel_rank, "kernel_rel_error": res.kernel_rel_error,

@@ -277,7 +277,13 @@ def search_settings(settings: InspectionSettings) -> Any:
     """The search's settings derived from the inspection's."""
     from .search import SearchSettings
 
+    cpd = settings.method in ("bofr2", "bofr1")
     return SearchSettings(
+        # CPD evaluations cost about 1 s each: with NOMAD's model searches off
+        # and blocks of 4 poll points both cores work (measured on case A1 with
+        # 50 evaluations: 31-34 s instead of 48 s, the same selected member).
+        block_size=4 if cpd else 2,
+        model_search=not cpd,
         method="bofr1" if settings.method == "bofr1" else "bofr2",
         budget=int(settings.evals),
         seed=int(settings.seed),

@@ -116,3 +116,24 @@ def test_cancel_before_any_evaluation_raises():
     tok.cancel()
     with pytest.raises(Cancelled):
         run_inspection(CAD, SCAN, InspectionSettings(method="bofr2", evals=2), cancel=tok)
+
+
+def test_cpd_evaluation_does_not_depend_on_earlier_ones():
+    """Worker processes evaluate different subsets: a result must depend only on its own parameters."""
+    from bofr_core.cpd_registrar import CPDRegistrar
+    from bofr_core.proximity import SurfaceQuery
+
+    cad, _ = read_mesh(CAD)
+    scan, _ = read_mesh(SCAN)
+    q = SurfaceQuery(cad)
+
+    def registrar():
+        r = CPDRegistrar(max_iter=25, tol=0)
+        r.prepare(scan, cad, q)
+        return r
+
+    warm = registrar()
+    warm.register({"lam": 0.1, "beta": 1.0})  # weak regulariser: refines its kernel
+    after = warm.register({"lam": 3.0, "beta": 1.0})
+    fresh = registrar().register({"lam": 3.0, "beta": 1.0})
+    np.testing.assert_array_equal(after.vertices, fresh.vertices)
