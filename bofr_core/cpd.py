@@ -757,6 +757,24 @@ def _sigma2_update(X: np.ndarray, T: np.ndarray, P1: np.ndarray, Pt1: np.ndarray
 
 
 # ============================================================================ nonrigid
+def _end_of_iteration(progress: Optional[ProgressCallback], stage: str, it: int, max_iter: int, sigma2: float,
+                      objective: float, rel_change: float, tol: float) -> tuple[float, Optional[str]]:
+    """Report one EM iteration and test the stopping rules (shared by rigid and nonrigid CPD).
+
+    Returns ``(sigma2, reason)``: sigma2 floored at :data:`SIGMA2_FLOOR`, and
+    ``"sigma2_floor"``, ``"tol"`` or None (go on).
+    """
+    name = "CPD" if stage == "cpd" else "rigid CPD"
+    emit(progress, Progress(stage=stage, done=it, total=max_iter,
+                            message=f"{name} iteration {it}/{max_iter}: sigma2={sigma2:.3g}",
+                            data={"sigma2": sigma2, "objective": objective, "rel_change": rel_change}))
+    if sigma2 <= SIGMA2_FLOOR:
+        return SIGMA2_FLOOR, "sigma2_floor"
+    if rel_change < tol:
+        return sigma2, "tol"
+    return sigma2, None
+
+
 def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w: float = 0.1,
                  max_iter: int = 150, tol: float = 1e-5, *, kernel: Optional[KernelFactorization] = None,
                  rank: Optional[int] = None, progress: Optional[ProgressCallback] = None,
@@ -895,15 +913,9 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
         sigma2 = _sigma2_update(X, T, P1, Pt1, PX, Np)
         if not (math.isfinite(sigma2) and np.all(np.isfinite(V))):
             raise ConvergenceError(f"CPD diverged at iteration {it}: sigma2={sigma2!r}")
-        emit(progress, Progress(stage="cpd", done=it, total=max_iter,
-                                message=f"CPD iteration {it}/{max_iter}: sigma2={sigma2:.3g}",
-                                data={"sigma2": sigma2, "objective": L, "rel_change": ntol}))
-        if sigma2 <= SIGMA2_FLOOR:
-            sigma2 = SIGMA2_FLOOR
-            converged, stop = True, "sigma2_floor"
-            break
-        if ntol < tol:
-            converged, stop = True, "tol"
+        sigma2, reason = _end_of_iteration(progress, 'cpd', it, max_iter, sigma2, L, ntol, tol)
+        if reason:
+            converged, stop = True, reason
             break
         L_old = L
 
@@ -1012,15 +1024,9 @@ def _rigid_cpd(moving, fixed, w, max_iter, tol, scale, progress, cancel,
         T = sc * (Y @ R.T) + t
         if not (math.isfinite(sigma2) and np.all(np.isfinite(R)) and math.isfinite(sc)):
             raise ConvergenceError(f"rigid CPD diverged at iteration {it}: sigma2={sigma2!r}")
-        emit(progress, Progress(stage="rigid_cpd", done=it, total=max_iter,
-                                message=f"rigid CPD iteration {it}/{max_iter}: sigma2={sigma2:.3g}",
-                                data={"sigma2": sigma2, "objective": L, "rel_change": ntol}))
-        if sigma2 <= SIGMA2_FLOOR:
-            sigma2 = SIGMA2_FLOOR
-            converged, stop = True, "sigma2_floor"
-            break
-        if ntol < tol:
-            converged, stop = True, "tol"
+        sigma2, reason = _end_of_iteration(progress, 'rigid_cpd', it, max_iter, sigma2, L, ntol, tol)
+        if reason:
+            converged, stop = True, reason
             break
         L_old = L
 
