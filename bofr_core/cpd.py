@@ -913,7 +913,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
         sigma2 = _sigma2_update(X, T, P1, Pt1, PX, Np)
         if not (math.isfinite(sigma2) and np.all(np.isfinite(V))):
             raise ConvergenceError(f"CPD diverged at iteration {it}: sigma2={sigma2!r}")
-        sigma2, reason = _end_of_iteration(progress, 'cpd', it, max_iter, sigma2, L, ntol, tol)
+        sigma2, reason = _end_of_iteration(progress, "cpd", it, max_iter, sigma2, L, ntol, tol)
         if reason:
             converged, stop = True, reason
             break
@@ -1024,7 +1024,7 @@ def _rigid_cpd(moving, fixed, w, max_iter, tol, scale, progress, cancel,
         T = sc * (Y @ R.T) + t
         if not (math.isfinite(sigma2) and np.all(np.isfinite(R)) and math.isfinite(sc)):
             raise ConvergenceError(f"rigid CPD diverged at iteration {it}: sigma2={sigma2!r}")
-        sigma2, reason = _end_of_iteration(progress, 'rigid_cpd', it, max_iter, sigma2, L, ntol, tol)
+        sigma2, reason = _end_of_iteration(progress, "rigid_cpd", it, max_iter, sigma2, L, ntol, tol)
         if reason:
             converged, stop = True, reason
             break
