@@ -115,6 +115,7 @@ import math
 import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import cached_property
@@ -155,6 +156,12 @@ _CHUNK_ENTRIES = 1 << 19          # ~4 MB of float64 per E-step chunk: stays in 
 _MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
 _SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fraction
 _TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
+# Exponents are clipped here before exp(): exp(-700) ~ 1e-304 is zero against any
+# denominator (>= c > _TINY_C, or >= 1 when shifted), while numpy's float64 exp
+# leaves its SIMD path for inputs in the underflow range and gets 5-10x slower
+# (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
+_EXP_FLOOR = -700.0
+_DENSE_ALL_ROWS = 0.85            # a chunk near more moving points than this takes them all (no gather)
 _D = 3
 
 
@@ -168,6 +175,19 @@ _D = 3
 # thread count. If no OpenBLAS is found this is a no-op.
 _BLAS_LOCK = threading.Lock()
 _BLAS_STATE: dict[str, Any] = {"depth": 0, "limiter": None}
+
+
+@contextmanager
+def _chunk_pool(threads: int) -> Iterator[Optional[ThreadPoolExecutor]]:
+    """A thread pool for the E-step's chunks, or None for one thread."""
+    if threads <= 1:
+        yield None
+        return
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cpd-estep")
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True)
 
 
 @contextmanager
@@ -589,8 +609,9 @@ class CPDResult:
         Wall time, including the kernel factorisation.
     kernel_rank : int
         Rank K of the kernel approximation (0 for rigid).
-    kernel_rel_error : float
-        Measured ``||G - U U^T||_F / ||G||_F`` (0 for rigid).
+    kernel_rel_error : float (property)
+        Measured ``||G - U U^T||_F / ||G||_F`` (0 for rigid); computed on first
+        access (it costs ~60 ms for 4,000 points, a tenth of a typical run).
     field : DisplacementField
         Callable ``points (K,3) mm -> displacement (K,3) mm``.
     stop_reason : str
@@ -614,7 +635,6 @@ class CPDResult:
     objective: list[float]
     seconds: float
     kernel_rank: int
-    kernel_rel_error: float
     field: DisplacementField
     stop_reason: str = ""
     normalization: Optional[Normalization] = None
@@ -622,8 +642,38 @@ class CPDResult:
     sparse_iterations: int = 0
     kernel_leak: float = 0.0
 
+    @property
+    def kernel_rel_error(self) -> float:
+        return 0.0 if self.kernel is None else self.kernel.rel_error
+
 
 # ============================================================================ E-step
+def _compact_order(X: np.ndarray, size: int) -> np.ndarray:
+    """A permutation of ``X`` (N, 3) whose consecutive runs of ``size`` points are compact.
+
+    Balanced recursive bisection along the widest axis, split at a multiple of
+    ``size``, so every run of ``size`` is one cell (a box tree's leaf).
+    Deterministic (stable sorts).
+    """
+    order = np.arange(len(X))
+    stack = [(0, len(X))]
+    while stack:
+        a, b = stack.pop()
+        n = b - a
+        if n <= size:
+            continue
+        idx = order[a:b]
+        P = X[idx]
+        axis = int(np.argmax(P.max(axis=0) - P.min(axis=0)))
+        idx = idx[np.argsort(P[:, axis], kind="stable")]
+        order[a:b] = idx
+        cells = -(-n // size)
+        mid = a + size * ((cells + 1) // 2)
+        stack.append((a, mid))
+        stack.append((mid, b))
+    return order
+
+
 class _EStep:
     """P1, Pt1, PX and the log-likelihood term without forming P.
 
@@ -633,11 +683,13 @@ class _EStep:
     Sparse path: KD-tree pairs within the truncation radius, sums by bincount.
     """
 
-    def __init__(self, X: np.ndarray, M: int, truncation: Optional[float]) -> None:
+    def __init__(self, X: np.ndarray, M: int, truncation: Optional[float],
+                 pool: Optional[ThreadPoolExecutor] = None) -> None:
         self.X = X
+        self._pool = pool
+        self._local = threading.local()
         self.N = len(X)
         self.M = M
-        self.xx = (X * X).sum(axis=1)
         self.truncation = truncation
         self._tree: Optional[cKDTree] = None
         # Columns per chunk: ~_CHUNK_ENTRIES entries (cache resident), at least 16,
@@ -645,7 +697,18 @@ class _EStep:
         nb = max(16, _CHUNK_ENTRIES // M)
         nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * M)), self.N)
         self.nb = int(nb)
+        # The dense path visits the fixed points in KD-tree leaf order, so each
+        # chunk is spatially compact and, once sigma is small, only the moving
+        # points within the truncation radius of its bounding box need to take part.
+        self.order = _compact_order(X, self.nb)
+        self.Xs = np.ascontiguousarray(X[self.order])
+        self.xxs = (self.Xs * self.Xs).sum(axis=1)
+        starts = list(range(0, self.N, self.nb))
+        self.starts = starts
+        self.box_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in starts]).reshape(-1, 3)
+        self.box_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in starts]).reshape(-1, 3)
         self.sparse_used = 0
+        self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
 
     @property
     def tree(self) -> cKDTree:
@@ -659,7 +722,7 @@ class _EStep:
         if r is not None and self._sparse_pays(T, r):
             self.sparse_used += 1
             return self._sparse(T, sigma2, c, r)
-        return self._dense(T, sigma2, c)
+        return self._dense(T, sigma2, c, r)
 
     # ---------------------------------------------------------------- decisions
     def _radius(self, sigma2: float, c: float) -> Optional[float]:
@@ -677,56 +740,116 @@ class _EStep:
         return est < _SPARSE_MAX_FRACTION * len(T) * self.N
 
     # ---------------------------------------------------------------- dense
-    def _dense(self, T: np.ndarray, sigma2: float, c: float):
-        M, N, X = self.M, self.N, self.X
+    def _dense(self, T: np.ndarray, sigma2: float, c: float, r: Optional[float] = None):
+        M, N = self.M, self.N
         k = 1.0 / sigma2
         Ta = np.empty((M, 5))
         Ta[:, :3] = T * k
         Ta[:, 3] = (T * T).sum(axis=1) * (-0.5 * k)
         Ta[:, 4] = 1.0
         Xa = np.empty((N, 5))
-        Xa[:, :3] = X
+        Xa[:, :3] = self.Xs
         Xa[:, 3] = 1.0
-        Xa[:, 4] = self.xx * (-0.5 * k)
-        shift = c <= _TINY_C
+        Xa[:, 4] = self.xxs * (-0.5 * k)
+        chunks = range(len(self.starts))
+        box = (T.min(axis=0), T.max(axis=0)) if M else (np.zeros(3), np.zeros(3))
+        if self._pool is None:
+            parts = [self._dense_chunk(T, box, Ta, Xa, k, c, r, i) for i in chunks]
+        else:
+            parts = list(self._pool.map(lambda i: self._dense_chunk(T, box, Ta, Xa, k, c, r, i), chunks))
+        # Accumulated in chunk order whatever ran them, so any thread count gives
+        # bit-identical sums.
         P1 = np.zeros(M)
         PX = np.zeros((M, 3))
-        Pt1 = np.empty(N)
+        Pt1s = np.empty(N)
         logden = 0.0
-        nb = self.nb
-        buf = np.empty((M, nb))
-        R = np.empty((nb, 4))
-        for j0 in range(0, N, nb):
-            j1 = min(N, j0 + nb)
-            w = j1 - j0
-            A = buf[:, :w] if w == nb else np.empty((M, w))
-            np.dot(Ta, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
-            if shift:
-                # w ~ 0 (c ~ 0): nothing may underflow, so shift by the per-point
-                # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
-                cm = A.max(axis=0)
-                A -= cm
-                np.exp(A, out=A)
-                se = A.sum(axis=0)
-                logd = np.log(se) + cm
-                if c > 0.0:
-                    logd = np.logaddexp(logd, math.log(c))
-                rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
-                logden += float(logd.sum())
+        entries = 0
+        for j0, rows, Z, pt1, logd in parts:
+            if rows is None:
+                P1 += Z[:, 0]
+                PX += Z[:, 1:]
+                entries += M * len(pt1)
             else:
-                np.exp(A, out=A)
-                se = A.sum(axis=0)
-                den = se + c                 # >= c > 0
-                rr = 1.0 / den
-                logden += float(np.log(den).sum())
-            Rw = R[:w]
-            Rw[:, 0] = rr
-            np.multiply(X[j0:j1], rr[:, None], out=Rw[:, 1:])
-            Z = A @ Rw
-            P1 += Z[:, 0]
-            PX += Z[:, 1:]
-            Pt1[j0:j1] = se * rr
+                P1[rows] += Z[:, 0]
+                PX[rows] += Z[:, 1:]
+                entries += len(rows) * len(pt1)
+            Pt1s[j0:j0 + len(pt1)] = pt1
+            logden += logd
+        Pt1 = np.empty(N)
+        Pt1[self.order] = Pt1s
+        self.dense_fraction.append(entries / max(1, M * N))
         return P1, Pt1, PX, logden
+
+    def _rows_near(self, T: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray, i: int,
+                   r: float) -> Optional[np.ndarray]:
+        """Moving points within ``r`` of chunk ``i``'s box (None: all or nearly all of them)."""
+        lo, hi = self.box_lo[i], self.box_hi[i]
+        if np.all(lo - r <= t_lo) and np.all(hi + r >= t_hi):
+            return None
+        gap = np.maximum(lo - T, 0.0)
+        np.maximum(gap, T - hi, out=gap)
+        near = np.einsum("ij,ij->i", gap, gap) <= r * r
+        rows = np.flatnonzero(near)
+        return None if len(rows) > _DENSE_ALL_ROWS * len(T) else rows
+
+    def _buffer(self) -> np.ndarray:
+        # One (M, nb) scratch block per thread: reused, so no page faults per chunk.
+        buf = getattr(self._local, "buf", None)
+        if buf is None:
+            buf = self._local.buf = np.empty((self.M, self.nb))
+        return buf
+
+    def _dense_chunk(self, T: np.ndarray, box: tuple[np.ndarray, np.ndarray], Ta: np.ndarray, Xa: np.ndarray,
+                     k: float, c: float, r: Optional[float], i: int):
+        """Chunk ``i`` of the sorted fixed points: ``(j0, rows, Z, Pt1 part, sum log den)``.
+
+        ``Z = A @ [rr, X rr]`` over the moving ``rows`` (None: all) within the
+        truncation radius of the chunk, shape (rows, 4).
+        """
+        j0 = self.starts[i]
+        j1 = min(self.N, j0 + self.nb)
+        w = j1 - j0
+        X = self.Xs[j0:j1]
+        rows = None if r is None else self._rows_near(T, box[0], box[1], i, r)
+        Tr = Ta if rows is None else Ta[rows]
+        if rows is None and w == self.nb:
+            A = self._buffer()
+        else:  # np.dot needs a contiguous out
+            A = self._buffer().reshape(-1)[:len(Tr) * w].reshape(len(Tr), w)
+        np.dot(Tr, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
+        # Clipping costs a pass over A: only needed if some exponent can be below the floor.
+        lo, hi = self.box_lo[i], self.box_hi[i]
+        if rows is None:
+            far2 = float(np.sum(np.maximum(np.abs(box[1] - lo), np.abs(hi - box[0])) ** 2))
+        else:  # every kept row is within r of the box
+            far2 = (r + float(np.linalg.norm(hi - lo))) ** 2
+        clip = 0.5 * far2 * k > -_EXP_FLOOR
+        if c <= _TINY_C:
+            # w ~ 0 (c ~ 0): nothing may underflow, so shift by the per-point
+            # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
+            cm = A.max(axis=0)
+            A -= cm
+            if clip:
+                np.maximum(A, _EXP_FLOOR, out=A)
+            np.exp(A, out=A)
+            se = A.sum(axis=0)
+            logd = np.log(se) + cm
+            if c > 0.0:
+                logd = np.logaddexp(logd, math.log(c))
+            rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
+            logsum = float(logd.sum())
+        else:
+            if clip:
+                np.maximum(A, _EXP_FLOOR, out=A)
+            np.exp(A, out=A)
+            se = A.sum(axis=0)
+            den = se + c                 # >= c > 0
+            rr = 1.0 / den
+            logsum = float(np.log(den).sum())
+        R = np.empty((w, 4))
+        R[:, 0] = rr
+        np.multiply(X, rr[:, None], out=R[:, 1:])
+        return j0, rows, A @ R, se * rr, logsum
 
     # ---------------------------------------------------------------- sparse
     def _sparse(self, T: np.ndarray, sigma2: float, c: float, r: float):
@@ -781,7 +904,7 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
                  cancel: Optional[CancelToken] = None, kernel_tol: float = DEFAULT_KERNEL_TOL,
                  kernel_leak: Optional[float] = DEFAULT_KERNEL_LEAK,
                  truncation: Optional[float] = DEFAULT_TRUNCATION,
-                 blas_threads: Optional[int] = 1) -> CPDResult:
+                 blas_threads: Optional[int] = 1, threads: int = 1) -> CPDResult:
     """Nonrigid CPD of ``moving`` (SCAN, GMM centroids) onto ``fixed`` (CAD, data).
 
     Parameters
@@ -825,6 +948,10 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
         E-step truncation tolerance delta (see module docstring); None = always dense.
     blas_threads : int or None
         OpenBLAS threads during the run (restored afterwards); None leaves BLAS alone.
+    threads : int
+        Python threads sharing the dense E-step's column chunks (numpy releases
+        the GIL in them). The chunks and the order they are summed in do not
+        depend on it, so any value gives bit-identical results.
 
     Returns
     -------
@@ -832,13 +959,14 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
     """
     if blas_threads is not None:
         blas_threads = _check_int("blas_threads", blas_threads, 1)
-    with _blas_threads(blas_threads):
+    threads = _check_int("threads", threads, 1)
+    with _blas_threads(blas_threads), _chunk_pool(threads) as pool:
         return _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, progress, cancel,
-                             kernel_tol, kernel_leak, truncation)
+                             kernel_tol, kernel_leak, truncation, pool)
 
 
 def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, progress, cancel, kernel_tol,
-                  kernel_leak, truncation) -> CPDResult:
+                  kernel_leak, truncation, pool=None) -> CPDResult:
     t0 = time.perf_counter()
     lam = _check_real("lambda", lam, 0.0)
     beta = _check_real("beta", beta, 0.0)
@@ -868,7 +996,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
     U = kernel.U
 
     sigma2 = _sigma2_init(X, Y)
-    estep = _EStep(X, M, truncation)
+    estep = _EStep(X, M, truncation, pool)
     T = Y.copy()
     V = np.zeros((U.shape[1], 3))
     objective: list[float] = []
@@ -922,10 +1050,9 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
     coef = kernel.E @ V
     fld = DisplacementField(norm, beta=beta, centers=kernel.centers, coef=coef)
     vertices = norm.inverse(T)
-    rel_err = kernel.rel_error
     return CPDResult(vertices=vertices, iterations=it if max_iter > 0 else 0, converged=converged,
                      sigma2=float(sigma2), objective=objective, seconds=time.perf_counter() - t0,
-                     kernel_rank=kernel.rank, kernel_rel_error=rel_err, field=fld,
+                     kernel_rank=kernel.rank, field=fld,
                      stop_reason=stop if max_iter > 0 else "max_iter", normalization=norm, kernel=kernel,
                      sparse_iterations=estep.sparse_used, kernel_leak=max_leak)
 
@@ -1037,6 +1164,6 @@ def _rigid_cpd(moving, fixed, w, max_iter, tol, scale, progress, cancel,
     fld = DisplacementField(norm, matrix=mat)
     res = CPDResult(vertices=norm.inverse(T), iterations=it if max_iter > 0 else 0, converged=converged,
                     sigma2=float(sigma2), objective=objective, seconds=time.perf_counter() - t0,
-                    kernel_rank=0, kernel_rel_error=0.0, field=fld, stop_reason=stop, normalization=norm,
+                    kernel_rank=0, field=fld, stop_reason=stop, normalization=norm,
                     kernel=None, sparse_iterations=estep.sparse_used)
     return mat, res

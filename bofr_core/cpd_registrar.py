@@ -86,14 +86,18 @@ class CPDRegistrar:
         *,
         progress: Optional[ProgressCallback] = None,
         cancel: Optional[CancelToken] = None,
+        threads: int = 1,
     ) -> RegistrationOutput:
-        """One nonrigid CPD with ``params = {"lam": ..., "beta": ...}``."""
+        """One nonrigid CPD with ``params = {"lam": ..., "beta": ...}``.
+
+        ``threads`` share the dense E-steps; the result does not depend on it.
+        """
         if self._scan is None:
             raise RuntimeError("CPDRegistrar.register called before prepare")
         lam, beta = float(params["lam"]), float(params["beta"])
         res = nonrigid_cpd(
             self._scan.vertices, self._cad_vertices, lam=lam, beta=beta, w=self.w, max_iter=self.max_iter,
-            tol=self.tol, kernel=self.kernel(beta, cancel), progress=progress, cancel=cancel,
+            tol=self.tol, kernel=self.kernel(beta, cancel), progress=progress, cancel=cancel, threads=threads,
         )
         # The run may have refined its copy of the kernel; the cache keeps the
         # base factorisation on purpose, so that every evaluation's result
@@ -101,6 +105,6 @@ class CPDRegistrar:
         # before it in the same worker process (serial == parallel).
         return RegistrationOutput(
             vertices=res.vertices, iterations=res.iterations, converged=res.converged, field=res.field,
-            info={"sigma2": res.sigma2, "kernel_rank": res.kernel_rank, "kernel_rel_error": res.kernel_rel_error,
+            info={"sigma2": res.sigma2, "kernel_rank": res.kernel_rank, "kernel_leak": res.kernel_leak,
                   "seconds": res.seconds},
         )

@@ -719,8 +719,13 @@ class _BlackBox:
         initial: Optional[np.ndarray],
         cancel: Optional[CancelToken],
         keep_field: str = "always",
+        threads: int = 1,
     ) -> dict[str, Any]:
-        """Register and measure. Exceptions become data: status ``ok``, ``failed`` or ``cancelled``."""
+        """Register and measure. Exceptions become data: status ``ok``, ``failed`` or ``cancelled``.
+
+        ``threads`` is passed to registrars whose ``register`` accepts it (a
+        speed hint: results must not depend on it).
+        """
         t0 = time.perf_counter()
         res: dict[str, Any] = {"status": "failed", "error": None, "iterations": 0, "vertices": None,
                                "field": None, "scalars": None, "max_vertex_strain": math.nan}
@@ -728,6 +733,8 @@ class _BlackBox:
             kwargs: dict[str, Any] = {"progress": None, "cancel": cancel}
             if initial is not None:
                 kwargs["initial"] = initial
+            if threads > 1 and _accepts(self.registrar, "threads"):
+                kwargs["threads"] = int(threads)
             out = self.registrar.register(dict(params), **kwargs)
             t_reg = time.perf_counter()
             res["register_seconds"] = t_reg - t0
@@ -777,17 +784,34 @@ def _child_ping() -> int:
     return os.getpid()
 
 
-def _child_evaluate(run_id: int, params: dict[str, float], initial: Optional[np.ndarray]) -> dict[str, Any]:
+def _child_evaluate(run_id: int, params: dict[str, float], initial: Optional[np.ndarray],
+                    threads: int = 1) -> dict[str, Any]:
     bb = _FORK_STATE[run_id]
-    return bb(params, initial, bb.cancel, keep_field="picklable")
+    return bb(params, initial, bb.cancel, keep_field="picklable", threads=threads)
 
 
-def _accepts_initial(registrar: Any) -> bool:
+def _accepts(registrar: Any, keyword: str) -> bool:
+    """Whether ``registrar.register`` takes the optional keyword ``keyword``."""
     try:
         sig = inspect.signature(registrar.register)
     except (TypeError, ValueError):
         return False
-    return "initial" in sig.parameters
+    return keyword in sig.parameters
+
+
+def _accepts_initial(registrar: Any) -> bool:
+    return _accepts(registrar, "initial")
+
+
+def _threads_per_job(n_jobs: int, workers: int) -> list[int]:
+    """Threads for each of a block's jobs on ``workers`` processes.
+
+    A block that does not fill the pool leaves cores idle (DMultiMads often
+    proposes one or three points): the jobs past the last full round get all
+    the workers' threads, since they run (mostly) alone.
+    """
+    full = n_jobs - n_jobs % workers
+    return [1 if k < full else workers for k in range(n_jobs)]
 
 
 # --------------------------------------------------------------------------- the run
@@ -973,10 +997,11 @@ class _Run:
                 out.append(res)
         return out
 
-    def _parallel(self, jobs: list) -> list[Optional[dict]]:
+    def _parallel(self, jobs: list, threads: Optional[list[int]] = None) -> list[Optional[dict]]:
         assert self.executor is not None and self.shared_cancel is not None
-        futs = [self.executor.submit(_child_evaluate, self.run_id, params, init)
-                for (_x, _u, params, init, _src) in jobs]
+        threads = threads or _threads_per_job(len(jobs), self._workers)
+        futs = [self.executor.submit(_child_evaluate, self.run_id, params, init, th)
+                for (_x, _u, params, init, _src), th in zip(jobs, threads)]
         out: list[Optional[dict]] = []
         broken: list[int] = []
         for k, f in enumerate(futs):

@@ -306,6 +306,72 @@ def test_truncated_estep_matches_dense() -> None:
     assert sparse.sigma2 == pytest.approx(dense.sigma2, rel=1e-6)
 
 
+def _estep_reference(T: np.ndarray, X: np.ndarray, sigma2: float, c: float):
+    """P1, Pt1, PX, sum log den straight from the definition (log-sum-exp, no clipping)."""
+    from scipy.special import logsumexp
+
+    E = -((T[:, None, :] - X[None, :, :]) ** 2).sum(axis=2) / (2.0 * sigma2)     # (M, N)
+    logden = logsumexp(np.vstack([E, np.full((1, len(X)), math.log(c))]), axis=0)
+    P = np.exp(E - logden)
+    return P.sum(axis=1), P.sum(axis=0), P @ X, float(logden.sum())
+
+
+@pytest.mark.parametrize("sigma2", [1.0, 0.05, 1e-3, 1e-5])
+def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.MonkeyPatch, sigma2: float) -> None:
+    """Small chunks (many compact ones), 1 or 2 threads, truncated or not, down to
+    sigma2 where most exponents fall below exp()'s underflow range."""
+    monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)   # 24 columns per chunk
+    Y, X = small_case()
+    norm = Normalization.from_fixed(X)
+    T, Xn = norm.forward(Y), norm.forward(X)
+    c = cpd_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
+    ref = _estep_reference(T, Xn, sigma2, c)
+    results = []
+    for truncation in (None, 1e-6):
+        for threads in (1, 2):
+            with cpd_mod._chunk_pool(threads) as pool:
+                es = cpd_mod._EStep(Xn, len(T), truncation, pool)
+                assert es.nb == 24 and len(es.starts) == 9
+                r = es._radius(sigma2, c)
+                out = es._dense(T, sigma2, c, r)
+            results.append(out)
+            rel = 1e-12 if truncation is None else 1e-6
+            for got, want in zip(out[:3], ref[:3]):
+                np.testing.assert_allclose(got, want, rtol=rel, atol=rel * np.abs(want).max())
+            assert out[3] == pytest.approx(ref[3], rel=1e-12)
+        if truncation is not None and sigma2 <= 1e-3:
+            assert es.dense_fraction[-1] < 0.5      # far chunks were skipped
+    # the thread count never changes a bit
+    for a, b in ((results[0], results[1]), (results[2], results[3])):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def test_compact_order_is_a_permutation_of_compact_runs() -> None:
+    rng = np.random.default_rng(3)
+    X = plate(40, 30)[rng.permutation(1200)]
+    order = cpd_mod._compact_order(X, 50)
+    assert np.array_equal(np.sort(order), np.arange(len(X)))
+
+    def mean_box_area(P: np.ndarray) -> float:
+        ext = [np.ptp(P[j:j + 50], axis=0) for j in range(0, len(P), 50)]
+        return float(np.mean([e[0] * e[1] for e in ext]))
+
+    # 24 runs of 50 tile the 300 x 200 plate: each about 1/24 of it
+    assert mean_box_area(X[order]) < 2.0 * 300 * 200 / 24 < 0.2 * mean_box_area(X)
+    assert np.array_equal(order, cpd_mod._compact_order(X, 50))
+
+
+def test_threads_give_bit_identical_registrations(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)
+    Y, X = small_case()
+    one = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=1)
+    two = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=2)
+    assert one.sparse_iterations > 0                      # both E-step paths were used
+    assert np.array_equal(one.vertices, two.vertices) and one.objective == two.objective
+    with pytest.raises(InputError, match="threads"):
+        nonrigid_cpd(Y, X, threads=0)
+
+
 def test_w_zero_and_tiny_w_with_far_point_match_pycpd() -> None:
     """w = 0 / w = 1e-40 (outlier constant ~0: the underflow-safe shifted E-step) with a far CAD point."""
     Y, X = small_case()

@@ -137,3 +137,6 @@ def test_cpd_evaluation_does_not_depend_on_earlier_ones():
     after = warm.register({"lam": 3.0, "beta": 1.0})
     fresh = registrar().register({"lam": 3.0, "beta": 1.0})
     np.testing.assert_array_equal(after.vertices, fresh.vertices)
+    # nor on how many threads the search gave it (lone jobs get both cores)
+    threaded = registrar().register({"lam": 3.0, "beta": 1.0}, threads=2)
+    np.testing.assert_array_equal(threaded.vertices, fresh.vertices)

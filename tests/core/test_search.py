@@ -142,6 +142,23 @@ class FieldPull(PullRegistrar):
         return out
 
 
+class ThreadsField(PidField):
+    """A picklable field that remembers the ``threads`` hint its registration got."""
+
+    def __init__(self, threads: int) -> None:
+        super().__init__(os.getpid())
+        self.threads = threads
+
+
+class ThreadsPull(PullRegistrar):
+    """Accepts the search's ``threads`` hint and keeps it in its field."""
+
+    def register(self, params, *, progress=None, cancel=None, initial=None, threads=1):
+        out = super().register(params, progress=progress, cancel=cancel, initial=initial)
+        out.field = ThreadsField(threads)
+        return out
+
+
 class CrashPull(PullRegistrar):
     """Kills its (worker) process for a > 3, as a segfaulting native solver would."""
 
@@ -405,6 +422,29 @@ def test_deterministic_and_serial_equals_parallel(problem):
     assert records(r1) == records(r2)
     assert any(e.warm_start_from is not None for e in r2.evaluations)
     assert len(r1.pareto) >= 2
+
+
+def test_threads_hint_fills_idle_cores(problem):
+    """Jobs past a block's last full round of workers get every worker's threads."""
+    from bofr_core.search import _threads_per_job
+
+    assert _threads_per_job(1, 2) == [2]
+    assert _threads_per_job(2, 2) == [1, 1]
+    assert _threads_per_job(3, 2) == [1, 1, 2]
+    assert _threads_per_job(4, 2) == [1, 1, 1, 1]
+    assert _threads_per_job(3, 1) == [1, 1, 1]
+    scan, cad, cq = problem
+    reg = prepared(ThreadsPull, problem)
+    r2 = run_search(reg, scan, cad, SearchSettings(budget=16, workers=2, block_size=4), cad_query=cq)
+    hints = {e.field.threads for e in r2.evaluations}
+    assert hints == {1, 2}
+    r1 = run_search(reg, scan, cad, SearchSettings(budget=16, workers=1, block_size=4), cad_query=cq)
+    assert {e.field.threads for e in r1.evaluations} == {1}
+    assert records(r1) == records(r2)
+    # a registrar without the keyword never receives it (PullRegistrar would raise TypeError)
+    plain = run_search(prepared(PullRegistrar, problem), scan, cad, SearchSettings(budget=8, workers=2),
+                       cad_query=cq)
+    assert all(e.ok for e in plain.evaluations)
 
 
 def test_without_warm_start(problem):
