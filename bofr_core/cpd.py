@@ -161,6 +161,7 @@ _TINY_C = 1e-30                   # below this the outlier term cannot rescue un
 # leaves its SIMD path for inputs in the underflow range and gets 5-10x slower
 # (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
 _EXP_FLOOR = -700.0
+_PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.5 r, reused while valid
 _DENSE_ALL_ROWS = 0.85            # a chunk near more moving points than this takes them all (no gather)
 _D = 3
 
@@ -708,6 +709,7 @@ class _EStep:
         self.box_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in starts]).reshape(-1, 3)
         self.box_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in starts]).reshape(-1, 3)
         self.sparse_used = 0
+        self._pairs: Optional[tuple] = None   # (T0, r_list, i, j, X[j]): the kept pair list
         self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
 
     @property
@@ -719,7 +721,7 @@ class _EStep:
     def __call__(self, T: np.ndarray, sigma2: float, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Returns P1 (M,), Pt1 (N,), PX (M, 3) and sum_n log(den_n)."""
         r = self._radius(sigma2, c)
-        if r is not None and self._sparse_pays(T, r):
+        if r is not None and (self._pairs_cover(T, r) or self._sparse_pays(T, r)):
             self.sparse_used += 1
             return self._sparse(T, sigma2, c, r)
         return self._dense(T, sigma2, c, r)
@@ -730,6 +732,20 @@ class _EStep:
             return None
         q = math.log(self.M / (self.truncation * c))
         return math.sqrt(2.0 * sigma2 * max(q, 4.5))  # never below 3 sigma
+
+    def _pairs_cover(self, T: np.ndarray, r: float) -> bool:
+        """Whether the kept pair list holds every pair now within ``r``.
+
+        It holds all pairs within ``r_list`` of the points ``T0`` it was built
+        for; a pair now within ``r`` was within ``r + max |T - T0|`` then.
+        """
+        if self._pairs is None:
+            return False
+        T0, r_list = self._pairs[0], self._pairs[1]
+        if r * _PAIR_PADDING**2 < r_list:   # r has shrunk: a fresh, shorter list is cheaper
+            return False
+        moved = math.sqrt(float(np.max(np.einsum("ij,ij->i", T - T0, T - T0)))) if len(T) else 0.0
+        return r + moved <= r_list
 
     def _sparse_pays(self, T: np.ndarray, r: float) -> bool:
         # Cheap deterministic estimate of the pair count from ~256 moving points.
@@ -853,20 +869,30 @@ class _EStep:
 
     # ---------------------------------------------------------------- sparse
     def _sparse(self, T: np.ndarray, sigma2: float, c: float, r: float):
-        M, N, X = self.M, self.N, self.X
-        pairs = cKDTree(T).sparse_distance_matrix(self.tree, r, output_type="ndarray")
-        i = pairs["i"].astype(np.intp)
-        j = pairs["j"].astype(np.intp)
-        e = pairs["v"]
-        e = np.exp((e * e) * (-0.5 / sigma2))
+        M, N = self.M, self.N
+        if not self._pairs_cover(T, r):
+            # A Verlet list: pairs within a padded radius, kept while the points
+            # move less than the padding, so the tail of the run (sigma2 and T
+            # nearly still) needs no new KD-tree. Pairs beyond r are masked out
+            # below, so the list changes nothing but the cost.
+            r_list = _PAIR_PADDING * r
+            pairs = cKDTree(T).sparse_distance_matrix(self.tree, r_list, output_type="ndarray")
+            i = pairs["i"].astype(np.intp)
+            j = pairs["j"].astype(np.intp)
+            self._pairs = (T.copy(), r_list, i, j, np.ascontiguousarray(self.X[j]))
+        _, _, i, j, Xj = self._pairs
+        d = T[i] - Xj
+        d2 = np.einsum("ij,ij->i", d, d)
+        e = np.exp(d2 * (-0.5 / sigma2))
+        e[d2 > r * r] = 0.0     # exact zeros: the sums equal those over the pairs within r
         se = np.bincount(j, weights=e, minlength=N)
         den = se + c
         rr = 1.0 / den
         p = e * rr[j]
         P1 = np.bincount(i, weights=p, minlength=M)
         PX = np.empty((M, 3))
-        for d in range(3):
-            PX[:, d] = np.bincount(i, weights=p * X[j, d], minlength=M)
+        for dim in range(3):
+            PX[:, dim] = np.bincount(i, weights=p * Xj[:, dim], minlength=M)
         Pt1 = se * rr
         return P1, Pt1, PX, float(np.log(den).sum())
 
@@ -1031,7 +1057,8 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
         a = lam * sigma2
         Dd = P1 / a
         Db = (PX - P1[:, None] * Y) / a
-        S = U.T @ (Dd[:, None] * U)
+        W = U * np.sqrt(Dd)[:, None]
+        S = W.T @ W                     # numpy runs A.T @ A as one symmetric rank-k update
         S += eye
         try:
             V = sla.cho_solve(sla.cho_factor(S, lower=True, check_finite=True), U.T @ Db)

@@ -346,6 +346,31 @@ def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.Monke
         assert all(np.array_equal(x, y) for x, y in zip(a, b))
 
 
+def test_sparse_pair_list_is_reused_only_while_it_covers_every_pair() -> None:
+    Y, X = small_case()
+    norm = Normalization.from_fixed(X)
+    T, Xn = norm.forward(Y), norm.forward(X)
+    sigma2 = 2e-3
+    c = cpd_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
+    es = cpd_mod._EStep(Xn, len(T), 1e-6)
+    r = es._radius(sigma2, c)
+    es._sparse(T, sigma2, c, r)
+    kept = es._pairs
+    assert 5 * len(T) < len(kept[2]) < 0.5 * len(T) * len(Xn)    # a real neighbourhood, not all pairs
+    pad = (cpd_mod._PAIR_PADDING - 1.0) * r
+    rng = np.random.default_rng(5)
+    for step, reused in ((0.3 * pad, True), (1.5 * pad, False)):
+        T2 = T + step * rng.choice([-1.0, 1.0], size=T.shape) / math.sqrt(3.0)   # every point moves `step`
+        got = es._sparse(T2, sigma2, c, r)
+        assert (es._pairs is kept) == reused
+        want = cpd_mod._EStep(Xn, len(T), 1e-6)._sparse(T2, sigma2, c, r)       # a fresh list
+        ref = _estep_reference(T2, Xn, sigma2, c)
+        for g, w_, e in zip(got[:3], want[:3], ref[:3]):
+            np.testing.assert_allclose(g, w_, rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(g, e, rtol=1e-6, atol=1e-6 * np.abs(e).max())
+        kept = es._pairs
+
+
 def test_compact_order_is_a_permutation_of_compact_runs() -> None:
     rng = np.random.default_rng(3)
     X = plate(40, 30)[rng.permutation(1200)]
