@@ -118,7 +118,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Any, Iterator, Optional
 
 import numpy as np
@@ -152,7 +152,7 @@ DEFAULT_TRUNCATION = 1e-6
 DEFAULT_KERNEL_LEAK = 1e-4
 _KERNEL_TOL_FLOOR = 1e-13         # residual traces below this are rounding noise
 
-_CHUNK_ENTRIES = 1 << 19          # ~4 MB of float64 per E-step chunk: stays in cache
+_CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk: stays in L2 (measured fastest)
 _MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
 _SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fraction
 _TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
@@ -162,7 +162,7 @@ _TINY_C = 1e-30                   # below this the outlier term cannot rescue un
 # (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
 _EXP_FLOOR = -700.0
 _PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.5 r, reused while valid
-_DENSE_ALL_ROWS = 0.85            # a chunk near more moving points than this takes them all (no gather)
+_ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
 _D = 3
 
 
@@ -678,9 +678,13 @@ def _compact_order(X: np.ndarray, size: int) -> np.ndarray:
 class _EStep:
     """P1, Pt1, PX and the log-likelihood term without forming P.
 
-    Dense path: column chunks of the fixed set; the exponent block
-    ``-|x - t|^2 / (2 sigma2)`` is a single GEMM of augmented coordinates
-    ``[t/sigma2, -|t|^2/(2 sigma2), 1] @ [x, 1, -|x|^2/(2 sigma2)]^T``.
+    Dense path: tiles of ``rb`` moving x ``nb`` fixed points (both sets in a
+    compact order, :func:`_compact_order`, so every tile's points are close
+    together); the exponent block ``-|x - t|^2 / (2 sigma2)`` of a column chunk
+    is a single GEMM of augmented coordinates
+    ``[t/sigma2, -|t|^2/(2 sigma2), 1] @ [x, 1, -|x|^2/(2 sigma2)]^T``. With a
+    truncation radius ``r``, a chunk only takes the row blocks whose bounding
+    box is within ``r`` of its own (a superset of the pairs within ``r``).
     Sparse path: KD-tree pairs within the truncation radius, sums by bincount.
     """
 
@@ -693,21 +697,23 @@ class _EStep:
         self.M = M
         self.truncation = truncation
         self._tree: Optional[cKDTree] = None
-        # Columns per chunk: ~_CHUNK_ENTRIES entries (cache resident), at least 16,
+        # Columns per chunk: ~_CHUNK_ENTRIES entries (L2 resident), at least 16,
         # never more than _MAX_CHUNK_BYTES of float64.
-        nb = max(16, _CHUNK_ENTRIES // M)
-        nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * M)), self.N)
+        nb = max(16, _CHUNK_ENTRIES // max(M, 1))
+        nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * max(M, 1))), max(self.N, 1))
         self.nb = int(nb)
-        # The dense path visits the fixed points in KD-tree leaf order, so each
-        # chunk is spatially compact and, once sigma is small, only the moving
-        # points within the truncation radius of its bounding box need to take part.
-        self.order = _compact_order(X, self.nb)
-        self.Xs = np.ascontiguousarray(X[self.order])
+        self.col_order = _compact_order(X, self.nb)
+        self.Xs = np.ascontiguousarray(X[self.col_order])
         self.xxs = (self.Xs * self.Xs).sum(axis=1)
-        starts = list(range(0, self.N, self.nb))
-        self.starts = starts
-        self.box_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in starts]).reshape(-1, 3)
-        self.box_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in starts]).reshape(-1, 3)
+        self.XR = np.c_[np.ones(self.N), self.Xs]          # [1, x] per sorted fixed point, (N, 4)
+        self.starts = list(range(0, self.N, self.nb))
+        self.col_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.col_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.rb = _ROW_BLOCK
+        self.row_order: Optional[np.ndarray] = None        # set from the first moving points seen
+        self.row_starts = np.arange(0, M, self.rb)
+        self._row_ranges = [np.arange(i, min(M, i + self.rb)) for i in self.row_starts]
+        self._ones = np.ones(M)
         self.sparse_used = 0
         self._pairs: Optional[tuple] = None   # (T0, r_list, i, j, X[j]): the kept pair list
         self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
@@ -758,114 +764,117 @@ class _EStep:
     # ---------------------------------------------------------------- dense
     def _dense(self, T: np.ndarray, sigma2: float, c: float, r: Optional[float] = None):
         M, N = self.M, self.N
+        if self.row_order is None:
+            # The moving points deform smoothly, so an order that is compact for
+            # the first ones stays compact for the run.
+            self.row_order = _compact_order(T, self.rb)
+        Tp = T[self.row_order]
         k = 1.0 / sigma2
         Ta = np.empty((M, 5))
-        Ta[:, :3] = T * k
-        Ta[:, 3] = (T * T).sum(axis=1) * (-0.5 * k)
+        Ta[:, :3] = Tp * k
+        Ta[:, 3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
         Ta[:, 4] = 1.0
         Xa = np.empty((N, 5))
         Xa[:, :3] = self.Xs
         Xa[:, 3] = 1.0
         Xa[:, 4] = self.xxs * (-0.5 * k)
+        rows, clip = self._tiles(Tp, r, k)
+        task = partial(self._dense_chunk, Ta, Xa, c, rows, clip)
         chunks = range(len(self.starts))
-        box = (T.min(axis=0), T.max(axis=0)) if M else (np.zeros(3), np.zeros(3))
-        if self._pool is None:
-            parts = [self._dense_chunk(T, box, Ta, Xa, k, c, r, i) for i in chunks]
-        else:
-            parts = list(self._pool.map(lambda i: self._dense_chunk(T, box, Ta, Xa, k, c, r, i), chunks))
+        parts = [task(i) for i in chunks] if self._pool is None else list(self._pool.map(task, chunks))
         # Accumulated in chunk order whatever ran them, so any thread count gives
         # bit-identical sums.
-        P1 = np.zeros(M)
-        PX = np.zeros((M, 3))
+        Z4 = np.zeros((M, 4))                  # [P1, PX] in row order
         Pt1s = np.empty(N)
-        logden = 0.0
+        logd = np.empty(N)
         entries = 0
-        for j0, rows, Z, pt1, logd in parts:
-            if rows is None:
-                P1 += Z[:, 0]
-                PX += Z[:, 1:]
-                entries += M * len(pt1)
+        for i, (Z, pt1, ld) in zip(chunks, parts):
+            j0 = self.starts[i]
+            if rows[i] is None:
+                Z4 += Z
             else:
-                P1[rows] += Z[:, 0]
-                PX[rows] += Z[:, 1:]
-                entries += len(rows) * len(pt1)
+                Z4[rows[i]] += Z
+            entries += len(Z) * len(pt1)
             Pt1s[j0:j0 + len(pt1)] = pt1
-            logden += logd
+            logd[j0:j0 + len(ld)] = ld
+        P1 = np.empty(M)
+        PX = np.empty((M, 3))
+        P1[self.row_order] = Z4[:, 0]
+        PX[self.row_order] = Z4[:, 1:]
         Pt1 = np.empty(N)
-        Pt1[self.order] = Pt1s
+        Pt1[self.col_order] = Pt1s
         self.dense_fraction.append(entries / max(1, M * N))
-        return P1, Pt1, PX, logden
+        return P1, Pt1, PX, float(logd.sum())
 
-    def _rows_near(self, T: np.ndarray, t_lo: np.ndarray, t_hi: np.ndarray, i: int,
-                   r: float) -> Optional[np.ndarray]:
-        """Moving points within ``r`` of chunk ``i``'s box (None: all or nearly all of them)."""
-        lo, hi = self.box_lo[i], self.box_hi[i]
-        if np.all(lo - r <= t_lo) and np.all(hi + r >= t_hi):
-            return None
-        gap = np.maximum(lo - T, 0.0)
-        np.maximum(gap, T - hi, out=gap)
-        near = np.einsum("ij,ij->i", gap, gap) <= r * r
-        rows = np.flatnonzero(near)
-        return None if len(rows) > _DENSE_ALL_ROWS * len(T) else rows
+    def _tiles(self, Tp: np.ndarray, r: Optional[float], k: float):
+        """Per column chunk: its rows (None: all) and whether exp() needs the clip.
 
-    def _buffer(self) -> np.ndarray:
-        # One (M, nb) scratch block per thread: reused, so no page faults per chunk.
-        buf = getattr(self._local, "buf", None)
-        if buf is None:
-            buf = self._local.buf = np.empty((self.M, self.nb))
-        return buf
-
-    def _dense_chunk(self, T: np.ndarray, box: tuple[np.ndarray, np.ndarray], Ta: np.ndarray, Xa: np.ndarray,
-                     k: float, c: float, r: Optional[float], i: int):
-        """Chunk ``i`` of the sorted fixed points: ``(j0, rows, Z, Pt1 part, sum log den)``.
-
-        ``Z = A @ [rr, X rr]`` over the moving ``rows`` (None: all) within the
-        truncation radius of the chunk, shape (rows, 4).
+        Row-block boxes against chunk boxes: a block takes part if its box is
+        within ``r`` of the chunk's; the clip is needed if the farthest pair of
+        the chunk's rows can have an exponent below the floor.
         """
+        lo = np.minimum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
+        hi = np.maximum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
+        clo, chi = self.col_lo[None], self.col_hi[None]            # (1, C, 3)
+        blo, bhi = lo[:, None], hi[:, None]                        # (B, 1, 3)
+        far2 = (np.maximum(np.abs(bhi - clo), np.abs(chi - blo)) ** 2).sum(axis=2)    # (B, C)
+        n_chunks = len(self.starts)
+        if r is None:
+            near = None
+        else:
+            gap = np.maximum(np.maximum(clo - bhi, blo - chi), 0.0)
+            near = (gap * gap).sum(axis=2) <= r * r                # (B, C)
+        rows: list[Optional[np.ndarray]] = []
+        clip = np.empty(n_chunks, dtype=bool)
+        for i in range(n_chunks):
+            if near is None or near[:, i].all():
+                rows.append(None)
+                clip[i] = 0.5 * k * float(far2[:, i].max(initial=0.0)) > -_EXP_FLOOR
+                continue
+            blocks = np.flatnonzero(near[:, i])
+            rows.append(np.concatenate([self._row_ranges[b] for b in blocks]) if len(blocks)
+                        else np.zeros(0, dtype=np.intp))
+            clip[i] = 0.5 * k * float(far2[blocks, i].max(initial=0.0)) > -_EXP_FLOOR
+        return rows, clip
+
+    def _buffer(self, size: int) -> np.ndarray:
+        # One scratch block per thread: reused, so no page faults per chunk.
+        buf = getattr(self._local, "buf", None)
+        if buf is None or buf.size < size:
+            buf = self._local.buf = np.empty(max(size, self.M * self.nb))
+        return buf[:size]
+
+    def _dense_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, rows: list, clip: np.ndarray, i: int):
+        """Column chunk ``i``: ``(Z = A @ [rr, X rr] over its rows (n, 4), Pt1 part, log den part)``."""
         j0 = self.starts[i]
         j1 = min(self.N, j0 + self.nb)
         w = j1 - j0
-        X = self.Xs[j0:j1]
-        rows = None if r is None else self._rows_near(T, box[0], box[1], i, r)
-        Tr = Ta if rows is None else Ta[rows]
-        if rows is None and w == self.nb:
-            A = self._buffer()
-        else:  # np.dot needs a contiguous out
-            A = self._buffer().reshape(-1)[:len(Tr) * w].reshape(len(Tr), w)
+        sel = rows[i]
+        Tr = Ta if sel is None else Ta[sel]
+        A = self._buffer(len(Tr) * w).reshape(len(Tr), w)
         np.dot(Tr, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
-        # Clipping costs a pass over A: only needed if some exponent can be below the floor.
-        lo, hi = self.box_lo[i], self.box_hi[i]
-        if rows is None:
-            far2 = float(np.sum(np.maximum(np.abs(box[1] - lo), np.abs(hi - box[0])) ** 2))
-        else:  # every kept row is within r of the box
-            far2 = (r + float(np.linalg.norm(hi - lo))) ** 2
-        clip = 0.5 * far2 * k > -_EXP_FLOOR
         if c <= _TINY_C:
             # w ~ 0 (c ~ 0): nothing may underflow, so shift by the per-point
             # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
-            cm = A.max(axis=0)
+            cm = A.max(axis=0) if len(Tr) else np.zeros(w)
             A -= cm
-            if clip:
+            if clip[i]:
                 np.maximum(A, _EXP_FLOOR, out=A)
             np.exp(A, out=A)
-            se = A.sum(axis=0)
+            se = self._ones[:len(Tr)] @ A
             logd = np.log(se) + cm
             if c > 0.0:
                 logd = np.logaddexp(logd, math.log(c))
             rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
-            logsum = float(logd.sum())
         else:
-            if clip:
-                np.maximum(A, _EXP_FLOOR, out=A)
+            if clip[i]:
+                np.maximum(A, _EXP_FLOOR, out=A)   # exp() leaves its fast path below ~-708
             np.exp(A, out=A)
-            se = A.sum(axis=0)
+            se = self._ones[:len(Tr)] @ A
             den = se + c                 # >= c > 0
             rr = 1.0 / den
-            logsum = float(np.log(den).sum())
-        R = np.empty((w, 4))
-        R[:, 0] = rr
-        np.multiply(X, rr[:, None], out=R[:, 1:])
-        return j0, rows, A @ R, se * rr, logsum
+            logd = np.log(den)
+        return A @ (self.XR[j0:j1] * rr[:, None]), se * rr, logd
 
     # ---------------------------------------------------------------- sparse
     def _sparse(self, T: np.ndarray, sigma2: float, c: float, r: float):

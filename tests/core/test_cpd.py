@@ -321,6 +321,7 @@ def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.Monke
     """Small chunks (many compact ones), 1 or 2 threads, truncated or not, down to
     sigma2 where most exponents fall below exp()'s underflow range."""
     monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)   # 24 columns per chunk
+    monkeypatch.setattr(cpd_mod, "_ROW_BLOCK", 16)             # 19 row blocks
     Y, X = small_case()
     norm = Normalization.from_fixed(X)
     T, Xn = norm.forward(Y), norm.forward(X)
@@ -388,6 +389,7 @@ def test_compact_order_is_a_permutation_of_compact_runs() -> None:
 
 def test_threads_give_bit_identical_registrations(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)
+    monkeypatch.setattr(cpd_mod, "_ROW_BLOCK", 16)
     Y, X = small_case()
     one = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=1)
     two = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=2)
