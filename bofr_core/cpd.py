@@ -162,6 +162,7 @@ _TINY_C = 1e-30                   # below this the outlier term cannot rescue un
 # (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
 _EXP_FLOOR = -700.0
 _PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.5 r, reused while valid
+_SPLIT_RANK = 96                  # from this kernel rank the M-step products are split in two row halves
 _ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
 _D = 3
 
@@ -906,6 +907,27 @@ class _EStep:
         return P1, Pt1, PX, float(np.log(den).sum())
 
 
+def _normal_equations(U: np.ndarray, Dd: np.ndarray, Db: np.ndarray,
+                      pool: Optional[ThreadPoolExecutor]) -> tuple[np.ndarray, np.ndarray]:
+    """``U^T diag(Dd) U`` (K, K) and ``U^T Db`` (K, 3) of the M-step.
+
+    Wide kernels (K >= _SPLIT_RANK) are summed over two fixed row halves, which
+    the pool (if any) computes at the same time: multi-threaded BLAS would be
+    faster still but is not bit-reproducible across thread counts (measured).
+    """
+    def part(rows: slice) -> tuple[np.ndarray, np.ndarray]:
+        Ur = U[rows]
+        W = Ur * np.sqrt(Dd[rows])[:, None]
+        return W.T @ W, Ur.T @ Db[rows]     # numpy runs A.T @ A as one symmetric rank-k update
+
+    if U.shape[1] < _SPLIT_RANK:
+        return part(slice(None))
+    h = len(U) // 2
+    halves = (slice(0, h), slice(h, None))
+    (S0, r0), (S1, r1) = map(part, halves) if pool is None else pool.map(part, halves)
+    return S0 + S1, r0 + r1
+
+
 def _sigma2_update(X: np.ndarray, T: np.ndarray, P1: np.ndarray, Pt1: np.ndarray, PX: np.ndarray,
                    Np: float) -> float:
     xPx = float(Pt1 @ (X * X).sum(axis=1))
@@ -1066,11 +1088,10 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
         a = lam * sigma2
         Dd = P1 / a
         Db = (PX - P1[:, None] * Y) / a
-        W = U * np.sqrt(Dd)[:, None]
-        S = W.T @ W                     # numpy runs A.T @ A as one symmetric rank-k update
+        S, rhs = _normal_equations(U, Dd, Db, pool)
         S += eye
         try:
-            V = sla.cho_solve(sla.cho_factor(S, lower=True, check_finite=True), U.T @ Db)
+            V = sla.cho_solve(sla.cho_factor(S, lower=True, check_finite=True), rhs)
         except (np.linalg.LinAlgError, ValueError) as exc:
             raise ConvergenceError(f"CPD: the M-step system became singular or non-finite ({exc})") from None
         T = Y + U @ V

@@ -395,6 +395,11 @@ def test_threads_give_bit_identical_registrations(monkeypatch: pytest.MonkeyPatc
     two = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=2)
     assert one.sparse_iterations > 0                      # both E-step paths were used
     assert np.array_equal(one.vertices, two.vertices) and one.objective == two.objective
+    # a narrow kernel: rank past the M-step's split into two row halves
+    one = nonrigid_cpd(Y, X, beta=0.3, max_iter=30, tol=0.0, threads=1)
+    two = nonrigid_cpd(Y, X, beta=0.3, max_iter=30, tol=0.0, threads=2)
+    assert one.kernel_rank >= cpd_mod._SPLIT_RANK
+    assert np.array_equal(one.vertices, two.vertices) and one.objective == two.objective
     with pytest.raises(InputError, match="threads"):
         nonrigid_cpd(Y, X, threads=0)
 
