@@ -715,6 +715,8 @@ class _EStep:
         self.row_starts = np.arange(0, M, self.rb)
         self._row_ranges = [np.arange(i, min(M, i + self.rb)) for i in self.row_starts]
         self._ones = np.ones(M)
+        self._block_sizes = np.diff(np.r_[self.row_starts, M]).astype(float)
+        self._chunk_sizes = np.diff(np.r_[self.starts, self.N]).astype(float)
         self.sparse_used = 0
         self._pairs: Optional[tuple] = None   # (T0, r_list, i, j, X[j]): the kept pair list
         self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
@@ -728,10 +730,17 @@ class _EStep:
     def __call__(self, T: np.ndarray, sigma2: float, c: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
         """Returns P1 (M,), Pt1 (N,), PX (M, 3) and sum_n log(den_n)."""
         r = self._radius(sigma2, c)
-        if r is not None and (self._pairs_cover(T, r) or self._sparse_pays(T, r)):
+        if r is not None and self._pairs_cover(T, r):
             self.sparse_used += 1
             return self._sparse(T, sigma2, c, r)
-        return self._dense(T, sigma2, c, r)
+        Tp = self._sorted_rows(T)
+        tiles = self._tiles(Tp, r, 1.0 / sigma2)
+        # Tiles entirely within r are pairs for sure: past the threshold the
+        # (costlier) pair-count estimate cannot choose the sparse path.
+        if r is not None and tiles[2] < _SPARSE_MAX_FRACTION and self._sparse_pays(T, r):
+            self.sparse_used += 1
+            return self._sparse(T, sigma2, c, r)
+        return self._dense(Tp, sigma2, c, tiles)
 
     # ---------------------------------------------------------------- decisions
     def _radius(self, sigma2: float, c: float) -> Optional[float]:
@@ -763,13 +772,17 @@ class _EStep:
         return est < _SPARSE_MAX_FRACTION * len(T) * self.N
 
     # ---------------------------------------------------------------- dense
-    def _dense(self, T: np.ndarray, sigma2: float, c: float, r: Optional[float] = None):
-        M, N = self.M, self.N
+    def _sorted_rows(self, T: np.ndarray) -> np.ndarray:
+        """The moving points in the E-step's compact row order."""
         if self.row_order is None:
             # The moving points deform smoothly, so an order that is compact for
             # the first ones stays compact for the run.
             self.row_order = _compact_order(T, self.rb)
-        Tp = T[self.row_order]
+        return T[self.row_order]
+
+    def _dense(self, Tp: np.ndarray, sigma2: float, c: float, tiles: tuple):
+        """The dense path on row-sorted points ``Tp`` with :meth:`_tiles`' ``tiles``."""
+        M, N = self.M, self.N
         k = 1.0 / sigma2
         Ta = np.empty((M, 5))
         Ta[:, :3] = Tp * k
@@ -779,7 +792,7 @@ class _EStep:
         Xa[:, :3] = self.Xs
         Xa[:, 3] = 1.0
         Xa[:, 4] = self.xxs * (-0.5 * k)
-        rows, clip = self._tiles(Tp, r, k)
+        rows, clip, _ = tiles
         task = partial(self._dense_chunk, Ta, Xa, c, rows, clip)
         chunks = range(len(self.starts))
         parts = [task(i) for i in chunks] if self._pool is None else list(self._pool.map(task, chunks))
@@ -808,7 +821,8 @@ class _EStep:
         return P1, Pt1, PX, float(logd.sum())
 
     def _tiles(self, Tp: np.ndarray, r: Optional[float], k: float):
-        """Per column chunk: its rows (None: all) and whether exp() needs the clip.
+        """Per column chunk its rows (None: all) and whether exp() needs the clip,
+        and the fraction of the M x N pairs surely within ``r`` (1 when r is None).
 
         Row-block boxes against chunk boxes: a block takes part if its box is
         within ``r`` of the chunk's; the clip is needed if the farthest pair of
@@ -822,9 +836,12 @@ class _EStep:
         n_chunks = len(self.starts)
         if r is None:
             near = None
+            sure = 1.0
         else:
             gap = np.maximum(np.maximum(clo - bhi, blo - chi), 0.0)
             near = (gap * gap).sum(axis=2) <= r * r                # (B, C)
+            inside = far2 <= r * r                                 # every pair of the tile is within r
+            sure = float(self._block_sizes @ inside @ self._chunk_sizes) / max(1, self.M * self.N)
         rows: list[Optional[np.ndarray]] = []
         clip = np.empty(n_chunks, dtype=bool)
         for i in range(n_chunks):
@@ -836,7 +853,7 @@ class _EStep:
             rows.append(np.concatenate([self._row_ranges[b] for b in blocks]) if len(blocks)
                         else np.zeros(0, dtype=np.intp))
             clip[i] = 0.5 * k * float(far2[blocks, i].max(initial=0.0)) > -_EXP_FLOOR
-        return rows, clip
+        return rows, clip, sure
 
     def _buffer(self, size: int) -> np.ndarray:
         # One scratch block per thread: reused, so no page faults per chunk.

@@ -334,7 +334,8 @@ def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.Monke
                 es = cpd_mod._EStep(Xn, len(T), truncation, pool)
                 assert es.nb == 24 and len(es.starts) == 9
                 r = es._radius(sigma2, c)
-                out = es._dense(T, sigma2, c, r)
+                Tp = es._sorted_rows(T)
+                out = es._dense(Tp, sigma2, c, es._tiles(Tp, r, 1.0 / sigma2))
             results.append(out)
             rel = 1e-12 if truncation is None else 1e-6
             for got, want in zip(out[:3], ref[:3]):
