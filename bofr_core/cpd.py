@@ -78,19 +78,34 @@ Differences from pycpd 2.0.0 (``pycpd.DeformableRegistration``), which we test a
 
 Speed
 -----
-The E-step is one ``M x N`` affinity evaluation done in column chunks of
-about ``2**19`` entries (a few MB, cache resident; never more than 64 MB) as
-one ``M x 5 @ 5 x n`` product giving the exponents directly, then ``exp`` and
-one ``M x n @ n x 4`` product for ``P1`` and ``PX``. All of it is float64:
-on this machine a float32 exponential was measured *slower* end to end
-(the float64 -> float32 cast costs more than the exp saves) and less accurate.
-Once ``sigma`` is small the E-step is truncated with a KD-tree: entries
-beyond the radius ``r = sigma sqrt(2 ln(M / (delta c)))`` are dropped, which
-changes any denominator by at most a relative ``delta`` (``truncation``,
-default 1e-6; for typical values ``r ~ 8 sigma``, i.e. dropped entries below
-``exp(-32)``). It is used only when an estimate says fewer than 1 % of the
-``M N`` pairs are within ``r`` (a pair costs ~30x a dense entry), and never
-when ``w = 0``.
+The E-step is one ``M x N`` affinity evaluation done in tiles: the CAD points
+in column chunks of about ``3 * 2**16`` entries (~1.5 MB, resident in this
+machine's 2 MB L2; measured fastest against 0.5-4 MB), the scan points in row
+blocks of 64, both in a compact spatial order (:func:`_compact_order`). Per
+chunk, one ``m x 5 @ 5 x n`` product gives the exponents directly, then
+``exp`` and one ``m x n @ n x 4`` product for ``P1`` and ``PX``. All of it is
+float64: on this machine a float32 exponential was measured *slower* end to
+end (the float64 -> float32 cast costs more than the exp saves) and less
+accurate. Exponents are clipped at -700 before ``exp`` where a chunk can
+reach that far: numpy's float64 ``exp`` is 5-10x slower in its underflow
+range (measured 6 ms against 43-72 ms for 4.6M entries), and ``exp(-700)``
+is zero against any denominator.
+
+Once ``sigma`` is small the E-step is truncated: entries beyond the radius
+``r = sigma sqrt(2 ln(M / (delta c)))`` are dropped, which changes any
+denominator by at most a relative ``delta`` (``truncation``, default 1e-6;
+for typical values ``r ~ 8 sigma``, i.e. dropped entries below ``exp(-32)``).
+The dense path then computes only the tiles whose boxes are within ``r``;
+when an estimate says fewer than 1 % of the ``M N`` pairs are within ``r`` a
+KD-tree pair list replaces the tiles. That list is kept with a 20 % padding
+of the radius and reused while no point has moved more than the padding
+(a Verlet list), so the long tail of a run, where ``sigma2`` and the points
+barely move, builds no trees. Never truncated when ``w = 0``.
+
+``threads > 1`` computes the dense chunks, and the M-step's two row halves of
+a wide kernel, on a thread pool; results are bit-identical to one thread
+(the work split and the summation order never depend on it). The search
+gives a registration the idle cores of a block that does not fill them.
 
 BLAS runs single-threaded inside the CPD functions (``blas_threads=1``, the
 previous setting is restored): the hot loop is many mid-sized memory-bound
@@ -105,7 +120,7 @@ points it reproduces the registered points.
 
 Determinism: no random sampling except a seeded row sample for the kernel
 error measurement; pivots are chosen deterministically (ties to the lowest
-index); chunk sizes depend only on the array sizes; BLAS is single-threaded.
+index); tile sizes depend only on the array sizes; BLAS is single-threaded.
 Same inputs -> bit-identical outputs.
 """
 from __future__ import annotations
