@@ -69,7 +69,12 @@ module-level classes); otherwise the evaluation's ``field`` is None. With
 NOMAD's model searches on, most blocks hold one point (measured: 40 rounds of
 two parallel evaluations for a budget of 50, block size 2 or 4); with
 ``model_search=False`` 32 rounds, i.e. about 1.3x vs 1.56x faster than serial
-on two cores, with an equally good front on the test problems. Only one
+on two cores, with an equally good front on the test problems. Blocks still
+often hold one or three points: a registrar whose ``register`` takes a
+``threads`` keyword gets every worker's threads for the jobs past a block's
+last full round (they run mostly alone), so the idle core helps them; it must
+return the same result for any value (CPD, measured on A1's 50-evaluation
+BOFR-2 search: 15.8 s -> 14.0 s of search wall time, one run each). Only one
 NOMAD run can be active per process (NOMAD has static state): concurrent calls
 of :func:`run_search` are serialised by a lock.
 
