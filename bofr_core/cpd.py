@@ -87,7 +87,7 @@ chunk, one ``m x 5 @ 5 x n`` product gives the exponents directly, then
 float64: on this machine a float32 exponential was measured *slower* end to
 end (the float64 -> float32 cast costs more than the exp saves) and less
 accurate. Exponents are clipped at -700 before ``exp`` where a chunk can
-reach that far: numpy's float64 ``exp`` is 5-10x slower in its underflow
+reach that far: numpy's float64 ``exp`` is 5-12x slower in its underflow
 range (measured 6 ms against 43-72 ms for 4.6M entries), and ``exp(-700)``
 is zero against any denominator.
 
@@ -173,10 +173,10 @@ _SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fract
 _TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
 # Exponents are clipped here before exp(): exp(-700) ~ 1e-304 is zero against any
 # denominator (>= c > _TINY_C, or >= 1 when shifted), while numpy's float64 exp
-# leaves its SIMD path for inputs in the underflow range and gets 5-10x slower
+# leaves its SIMD path for inputs in the underflow range and gets 5-12x slower
 # (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
 _EXP_FLOOR = -700.0
-_PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.5 r, reused while valid
+_PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.2 r, reused while they cover r
 _SPLIT_RANK = 96                  # from this kernel rank the M-step products are split in two row halves
 _ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
 _D = 3

@@ -95,6 +95,11 @@ class Registrar(Protocol):
     ``register`` once per black-box evaluation. ``register`` must be
     deterministic for given parameters and must check ``cancel`` at least once
     per iteration.
+
+    Two optional keywords of ``register`` are used when present: ``initial``
+    (registered vertices (n, 3) of an earlier evaluation to warm-start from)
+    and ``threads`` (how many threads it may use now; a speed hint only, the
+    result must not depend on it).
     """
 
     name: str

@@ -716,6 +716,7 @@ class _BlackBox:
         self.noise = float(noise)
         self.strain_limit = strain_limit
         self.warm = warm
+        self.takes_threads = _accepts(registrar, "threads")
         self.cancel: Optional[CancelToken] = None  # the token workers check
 
     def __call__(
@@ -738,7 +739,7 @@ class _BlackBox:
             kwargs: dict[str, Any] = {"progress": None, "cancel": cancel}
             if initial is not None:
                 kwargs["initial"] = initial
-            if threads > 1 and _accepts(self.registrar, "threads"):
+            if threads > 1 and self.takes_threads:
                 kwargs["threads"] = int(threads)
             out = self.registrar.register(dict(params), **kwargs)
             t_reg = time.perf_counter()
@@ -1002,9 +1003,9 @@ class _Run:
                 out.append(res)
         return out
 
-    def _parallel(self, jobs: list, threads: Optional[list[int]] = None) -> list[Optional[dict]]:
+    def _parallel(self, jobs: list) -> list[Optional[dict]]:
         assert self.executor is not None and self.shared_cancel is not None
-        threads = threads or _threads_per_job(len(jobs), self._workers)
+        threads = _threads_per_job(len(jobs), self._workers)
         futs = [self.executor.submit(_child_evaluate, self.run_id, params, init, th)
                 for (_x, _u, params, init, _src), th in zip(jobs, threads)]
         out: list[Optional[dict]] = []
