@@ -297,6 +297,22 @@ def _fingerprint(points: np.ndarray, beta: float) -> str:
     return h.hexdigest()
 
 
+def _common_inputs(moving: Any, fixed: Any, w: Any, max_iter: Any, tol: Any, truncation: Any):
+    """Checked settings and normalised points shared by rigid and nonrigid CPD.
+
+    Returns ``(w, max_iter, tol, truncation, norm, Y (M, 3), X (N, 3))``.
+    """
+    w = _check_real("w (outlier weight)", w, 0.0, 1.0, lo_open=False, hi_open=True)
+    max_iter = _check_int("max_iter", max_iter, 0)
+    tol = _check_real("tol", tol, 0.0, lo_open=False)
+    if truncation is not None:
+        truncation = _check_real("truncation", truncation, 0.0, 1.0)
+    Ym = _as_points("moving", moving)
+    Xm = _as_points("fixed", fixed)
+    norm = Normalization.from_fixed(Xm)
+    return w, max_iter, tol, truncation, norm, norm.forward(Ym), norm.forward(Xm)
+
+
 def _sigma2_init(X: np.ndarray, Y: np.ndarray) -> float:
     """(M tr(X^T X) + N tr(Y^T Y) - 2 sum(X)^T sum(Y)) / (D M N) = mean |x - y|^2 / D."""
     N, M = len(X), len(Y)
@@ -1059,16 +1075,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
     t0 = time.perf_counter()
     lam = _check_real("lambda", lam, 0.0)
     beta = _check_real("beta", beta, 0.0)
-    w = _check_real("w (outlier weight)", w, 0.0, 1.0, lo_open=False, hi_open=True)
-    max_iter = _check_int("max_iter", max_iter, 0)
-    tol = _check_real("tol", tol, 0.0, lo_open=False)
-    if truncation is not None:
-        truncation = _check_real("truncation", truncation, 0.0, 1.0)
-    Ym = _as_points("moving", moving)
-    Xm = _as_points("fixed", fixed)
-    norm = Normalization.from_fixed(Xm)
-    Y = norm.forward(Ym)
-    X = norm.forward(Xm)
+    w, max_iter, tol, truncation, norm, Y, X = _common_inputs(moving, fixed, w, max_iter, tol, truncation)
     M, N = len(Y), len(X)
 
     check(cancel)
@@ -1191,16 +1198,7 @@ def rigid_cpd(moving: Any, fixed: Any, w: float = 0.1, max_iter: int = 100, tol:
 def _rigid_cpd(moving, fixed, w, max_iter, tol, scale, progress, cancel,
                truncation) -> tuple[np.ndarray, CPDResult]:
     t0 = time.perf_counter()
-    w = _check_real("w (outlier weight)", w, 0.0, 1.0, lo_open=False, hi_open=True)
-    max_iter = _check_int("max_iter", max_iter, 0)
-    tol = _check_real("tol", tol, 0.0, lo_open=False)
-    if truncation is not None:
-        truncation = _check_real("truncation", truncation, 0.0, 1.0)
-    Ym = _as_points("moving", moving)
-    Xm = _as_points("fixed", fixed)
-    norm = Normalization.from_fixed(Xm)
-    Y = norm.forward(Ym)
-    X = norm.forward(Xm)
+    w, max_iter, tol, truncation, norm, Y, X = _common_inputs(moving, fixed, w, max_iter, tol, truncation)
     M, N = len(Y), len(X)
     sigma2 = _sigma2_init(X, Y)
     estep = _EStep(X, M, truncation)
