@@ -65,7 +65,7 @@ class MemberView:
 
 #: Core modules an inspection's result is made of: imported up front so that
 #: unpickling the first result (and showing members) does not import them.
-CORE_MODULES = ("bofr_core.align", "bofr_core.search", "bofr_core.defects", "bofr_core.criteria",
+CORE_MODULES = ("bofr_core.align", "bofr_core.search", "bofr_core.measure", "bofr_core.criteria",
                 "bofr_core.simplify", "bofr_core.io")
 
 

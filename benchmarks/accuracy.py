@@ -46,7 +46,7 @@ sys.path.insert(0, str(ROOT))
 
 from bofr_core.align import align_rigid  # noqa: E402
 from bofr_core.criteria import evaluate  # noqa: E402
-from bofr_core.defects import identify_defects  # noqa: E402
+from bofr_core.measure import identify_defects  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
 from bofr_core.synthetic import CASES, make_case, write_case  # noqa: E402

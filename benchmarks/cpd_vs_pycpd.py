@@ -64,7 +64,7 @@ def _rss_mb() -> float:
 
 def worker(engine: str, iters: int, out: str) -> None:
     """Run one engine on the case, save vertices (mm) and figures."""
-    from bofr_core.cpd import Normalization, nonrigid_cpd
+    from bofr_core.registration.cpd import Normalization, nonrigid_cpd
 
     scan, cad = make_case()
     norm = Normalization.from_fixed(cad)

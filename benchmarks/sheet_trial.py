@@ -33,7 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bofr_core.criteria import strain  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
-from bofr_core.sheet import SheetRegistrar  # noqa: E402
+from bofr_core.registration.sheet import SheetRegistrar  # noqa: E402
 from bofr_core.synthetic import make_case  # noqa: E402
 
 

@@ -71,7 +71,7 @@ class ProgressPrinter:
 # --------------------------------------------------------------------- register
 def cmd_register(args: argparse.Namespace) -> int:
     from .align import AlignmentResult, align_rigid
-    from .cpd import nonrigid_cpd
+    from .registration.cpd import nonrigid_cpd
     from .criteria import evaluate
     from .io import atomic_write_text, write_mesh
     from .pipeline import load_mesh, to_json

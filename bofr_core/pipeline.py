@@ -11,7 +11,7 @@ serialises (``registered.ply``, ``result.json``, ``members.npz``).
 Methods
 -------
 ``sheet``
-    The thin-sheet registrar (:mod:`bofr_core.sheet`): bending free, stretch
+    The thin-sheet registrar (:mod:`bofr_core.registration.sheet`): bending free, stretch
     expensive; objectives (Hausdorff, strain). The default.
 ``bofr2``
     The paper's BOFR-2: nonrigid CPD, objectives (Hausdorff, strain), QoS
@@ -246,11 +246,11 @@ def load_mesh(path: Path | str) -> tuple[Mesh, InputInfo]:
 def make_registrar(settings: InspectionSettings) -> Any:
     """The registrar of ``settings.method``, with bounds overridden as asked."""
     if settings.method == "sheet":
-        from .sheet import SheetRegistrar
+        from .registration.sheet import SheetRegistrar
 
         reg = SheetRegistrar()
     else:
-        from .cpd_registrar import CPDRegistrar
+        from .registration.cpd_registrar import CPDRegistrar
 
         reg = CPDRegistrar(w=settings.w)
     if settings.bounds:
@@ -426,7 +426,7 @@ def show_member(
     Raises InputError if ``index`` is not a successful evaluation.
     """
     from .criteria import evaluate
-    from .defects import identify_defects
+    from .measure import identify_defects
     from .simplify import carry_displacement
 
     if index not in insp.member_vertices:

@@ -8,8 +8,8 @@ import pytest
 from pycpd import DeformableRegistration
 from scipy.spatial.transform import Rotation
 
-from bofr_core import cpd as cpd_mod
-from bofr_core.cpd import (
+from bofr_core.registration import cpd as cpd_mod
+from bofr_core.registration.cpd import (
     SIGMA2_FLOOR,
     KernelFactorization,
     Normalization,

@@ -7,7 +7,7 @@ import pytest
 import triangle
 from scipy import stats
 
-from bofr_core.defects import (
+from bofr_core.measure import (
     DefectReport, Zone, contour_corners, defect_regions, fit_circle_2d, generalized_esd,
     identify_defects, mae, mae_rating, mae_summary, measure_contour, sae, surface_deviation,
 )
@@ -510,7 +510,7 @@ def test_mae_sae_hand_values():
 
 
 def test_contour_breaks_split_lines_and_fillets():
-    from bofr_core.defects import contour_breaks
+    from bofr_core.measure import contour_breaks
 
     # A 100 x 60 rectangle with 10 mm fillets, walked counter-clockwise.
     pts = []

@@ -120,7 +120,7 @@ def test_cancel_before_any_evaluation_raises():
 
 def test_cpd_evaluation_does_not_depend_on_earlier_ones():
     """Worker processes evaluate different subsets: a result must depend only on its own parameters."""
-    from bofr_core.cpd_registrar import CPDRegistrar
+    from bofr_core.registration.cpd_registrar import CPDRegistrar
     from bofr_core.proximity import SurfaceQuery
 
     cad, _ = read_mesh(CAD)

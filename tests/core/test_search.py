@@ -20,7 +20,7 @@ from bofr_core.errors import ConvergenceError, InputError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken, check
 from bofr_core.proximity import SurfaceQuery
-from bofr_core.registrar import Parameter, RegistrationOutput
+from bofr_core.registration.base import Parameter, RegistrationOutput
 from bofr_core.search import (
     AL7050_T7451_YIELD_MPA,
     AL7050_T7451_YOUNGS_MPA,

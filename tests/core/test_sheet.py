@@ -20,8 +20,8 @@ from bofr_core.errors import Cancelled, InputError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken
 from bofr_core.proximity import SurfaceQuery
-from bofr_core.registrar import Parameter, Registrar
-from bofr_core.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _local_quadratic_smoother, _polar_2
+from bofr_core.registration.base import Parameter, Registrar
+from bofr_core.registration.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _local_quadratic_smoother, _polar_2
 
 W, H = 240.0, 160.0
 HOLE_C, HOLE_R = np.array([80.0, 90.0]), 10.0

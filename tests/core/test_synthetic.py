@@ -95,7 +95,7 @@ def test_cad_mesh_represents_its_nominal_surface(name):
     # ... so the exact answer of a registration is on the CAD surface up to the
     # noise (normal component: on convex contour arcs a true boundary point
     # overhangs the CAD's chords in plane by up to CHORD_TOL_MM).
-    from bofr_core.defects import surface_deviation
+    from bofr_core.measure import surface_deviation
 
     m0, _ = c.noise_free()
     clean = c.kda == 0  # dents and offset contours are meant to be off the CAD

@@ -2,7 +2,7 @@
 =============================
 
 BOFR Steps 1-5 (paper Algorithm 1): a black box that registers the SCAN onto
-the CAD with a :class:`~bofr_core.registrar.Registrar` for given parameters and
+the CAD with a :class:`~bofr_core.registration.Registrar` for given parameters and
 returns two criteria; NOMAD 4's DMultiMads (the successor of the paper's
 BiMADS) minimises both over the registrar's two parameters; the Pareto front of
 the evaluated points; and the optimality heuristic that picks one member.
@@ -21,7 +21,7 @@ The objective pair can be overridden with :attr:`SearchSettings.objectives`.
 
 Search space. NOMAD sees one variable ``u_i`` in ``[0, 1]`` per registrar
 parameter: ``u = (log10(p) - log10(lower)) / (log10(upper) - log10(lower))``
-for a log-scale :class:`~bofr_core.registrar.Parameter` (``log=True``), and
+for a log-scale :class:`~bofr_core.registration.Parameter` (``log=True``), and
 ``u = (p - lower) / (upper - lower)`` otherwise. The start point is the
 parameter's ``initial``. With NOMAD's default initial frame (a tenth of each
 variable's range) the first polls move by 0.1 decade-fractions of the range.
@@ -103,12 +103,12 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from . import criteria as _criteria
-from .errors import Cancelled, InputError
-from .mesh import Mesh
-from .progress import CancelToken, Progress, ProgressCallback, emit
-from .proximity import SurfaceQuery
-from .registrar import Parameter, Registrar
+from .. import criteria as _criteria
+from ..errors import Cancelled, InputError
+from ..mesh import Mesh
+from ..progress import CancelToken, Progress, ProgressCallback, emit
+from ..proximity import SurfaceQuery
+from ..registration.base import Parameter, Registrar
 
 SEED = 0
 """Default NOMAD seed: the same front every time."""

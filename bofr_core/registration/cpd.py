@@ -141,8 +141,8 @@ import scipy.linalg as sla
 from scipy.spatial import cKDTree
 from threadpoolctl import threadpool_limits
 
-from .errors import ConvergenceError, InputError
-from .progress import CancelToken, Progress, ProgressCallback, check, emit
+from ..errors import ConvergenceError, InputError
+from ..progress import CancelToken, Progress, ProgressCallback, check, emit
 
 __all__ = [
     "Normalization",

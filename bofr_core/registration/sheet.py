@@ -119,13 +119,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as sla
 from scipy.spatial import cKDTree
 
-from .criteria import DEFAULT_NOISE_MM
-from .errors import ConvergenceError, InputError
-from .mesh import Mesh
-from .progress import CancelToken, Progress, ProgressCallback, check, emit
-from .proximity import SurfaceQuery, closest_point_on_triangles
-from .registrar import Parameter, RegistrationOutput
-from .simplify import barycentric
+from ..criteria import DEFAULT_NOISE_MM
+from ..errors import ConvergenceError, InputError
+from ..mesh import Mesh
+from ..progress import CancelToken, Progress, ProgressCallback, check, emit
+from ..proximity import SurfaceQuery, closest_point_on_triangles
+from .base import Parameter, RegistrationOutput
+from ..simplify import barycentric
 
 # Bounds, measured on the virtual cases (single registrations scored as in
 # benchmarks/accuracy.py). Below a few 1e3 the boundary term pulls contour
@@ -498,7 +498,7 @@ class _FaceTracker:
 class SheetRegistrar:
     """Thin-sheet flexible registrar: bending free, in-plane stretch expensive.
 
-    Implements :class:`bofr_core.registrar.Registrar`. See the module
+    Implements :class:`bofr_core.registration.Registrar`. See the module
     docstring for the energy and the solver.
 
     Parameters

@@ -5,9 +5,9 @@ The small interface the bi-objective search is built around. A registrar
 deforms the (rigidly pre-aligned) SCAN onto the CAD given a dict of named
 parameters; the search only knows the parameters' names, bounds and scales.
 
-Two registrars exist: :class:`bofr_core.cpd_registrar.CPDRegistrar` (the paper's
+Two registrars exist: :class:`bofr_core.registration.cpd_registrar.CPDRegistrar` (the paper's
 nonrigid CPD, parameters ``lam`` and ``beta``) and the thin-sheet registrar in
-:mod:`bofr_core.sheet` (bending free, stretch expensive).
+:mod:`bofr_core.registration.sheet` (bending free, stretch expensive).
 """
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ from typing import Any, Callable, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
-from .mesh import Mesh
-from .progress import CancelToken, ProgressCallback
-from .proximity import SurfaceQuery
+from ..mesh import Mesh
+from ..progress import CancelToken, ProgressCallback
+from ..proximity import SurfaceQuery
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 
 The paper's registrar (BOFR-1 and BOFR-2): nonrigid Coherent Point Drift with
 the pre-aligned SCAN vertices as GMM centroids and the CAD vertices as data,
-behind the :class:`~bofr_core.registrar.Registrar` interface.
+behind the :class:`~bofr_core.registration.Registrar` interface.
 
 Parameters searched
 -------------------
@@ -12,7 +12,7 @@ Parameters searched
     likelihood fit and smoothness). Large = stiff.
 ``beta``, log scale in [0.3, 5], initial 2
     Width of the Gaussian smoothness kernel, in units of the CAD's RMS radius
-    (see :mod:`bofr_core.cpd` for the normalisation). Large = only broad,
+    (see :mod:`bofr_core.registration.cpd` for the normalisation). Large = only broad,
     global deformations. Below about 0.3 the kernel's rank (and the cost of
     every iteration) grows quickly while such local deformations are exactly
     what must not happen to a part with defects.
@@ -28,10 +28,10 @@ from typing import Optional
 import numpy as np
 
 from .cpd import KernelFactorization, Normalization, nonrigid_cpd
-from .mesh import Mesh
-from .progress import CancelToken, ProgressCallback
-from .proximity import SurfaceQuery
-from .registrar import Parameter, RegistrationOutput
+from ..mesh import Mesh
+from ..progress import CancelToken, ProgressCallback
+from ..proximity import SurfaceQuery
+from .base import Parameter, RegistrationOutput
 
 CPD_PARAMETERS = (
     Parameter("lam", 0.1, 1000.0, 2.0, True, "CPD smoothness strength lambda: larger is stiffer"),

@@ -56,10 +56,10 @@ from scipy import stats
 from scipy.optimize import least_squares
 from scipy.sparse.csgraph import connected_components
 
-from .errors import InputError
-from .mesh import Mesh
-from .progress import CancelToken, Progress, ProgressCallback, check, emit
-from .proximity import SurfaceQuery
+from ..errors import InputError
+from ..mesh import Mesh
+from ..progress import CancelToken, Progress, ProgressCallback, check, emit
+from ..proximity import SurfaceQuery
 
 DEFAULT_TOLERANCE_MM = 1.0
 """Overall profile tolerance range of the paper's aerospace parts (Section 3.2), mm."""
