@@ -27,7 +27,9 @@ RECORD_KEYS = frozenset({"index", "hausdorff", "strain", "stretch", "qos", "max_
 
 def objectives_of(method: str) -> tuple[str, str]:
     """The two plotted objectives of a method (BOFR-1 trades stretch, the others strain)."""
-    return ("hausdorff", "stretch") if method == "bofr1" else ("hausdorff", "strain")
+    from bofr_core.registration import get_method
+
+    return get_method(method).objectives
 
 
 def finite(x: object) -> bool:

@@ -122,8 +122,7 @@ def recommended_of(insp: pipeline.Inspection) -> Optional[int]:
     try:
         from bofr_core.search import select_member
 
-        method = (getattr(search, "settings", None) or {}).get("method") or (
-            "bofr1" if insp.settings.method == "bofr1" else "bofr2")
+        method = (getattr(search, "settings", None) or {}).get("method") or insp.settings.method
         if search.pareto:
             return int(select_member(search.evaluations, search.pareto, method,
                                      objectives=tuple(search.objectives))[0])

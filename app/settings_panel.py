@@ -21,12 +21,8 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout
 
 from bofr_core import pipeline
 from bofr_core.errors import InputError
+from bofr_core.registration import METHODS
 
-METHOD_LABELS = {
-    "sheet": "Thin sheet (default)",
-    "bofr2": "BOFR-2: nonrigid CPD, QoS selection",
-    "bofr1": "BOFR-1: nonrigid CPD, smallest stretch",
-}
 STORE_KEY = "settings/inspection"
 
 _PARAM_CACHE: dict[str, Optional[tuple]] = {}
@@ -98,8 +94,8 @@ class SettingsPanel(QWidget):
         self._current_method = d.method
 
         self.method = QComboBox()
-        for m in pipeline.METHODS:
-            self.method.addItem(METHOD_LABELS.get(m, m), m)
+        for m in METHODS.values():
+            self.method.addItem(m.label, m.name)
         self.method.setToolTip("Registrar and objectives. Thin sheet: bending is free, stretching expensive "
                                "(Hausdorff vs strain). BOFR-2: the paper's nonrigid CPD with QoS selection. "
                                "BOFR-1: nonrigid CPD, Hausdorff vs stretch, smallest-stretch selection.")
@@ -184,7 +180,7 @@ class SettingsPanel(QWidget):
         self._bounds_by_method[self._current_method] = self._read_bounds()
         self._current_method = self.current_method()
         self._show_bounds(self._current_method, self._bounds_by_method.get(self._current_method, {}))
-        self.w.setEnabled(self._current_method != "sheet")
+        self.w.setEnabled(METHODS[self._current_method].uses_outlier_weight)
         self.methodChanged.emit(self._current_method)
 
     def current_method(self) -> str:
@@ -248,7 +244,7 @@ class SettingsPanel(QWidget):
         self.tolerance.setValue(float(s.tolerance))
         self.noise.setValue(float(s.noise))
         self.w.setValue(float(s.w))
-        self.w.setEnabled(self._current_method != "sheet")
+        self.w.setEnabled(METHODS[self._current_method].uses_outlier_weight)
         self.seed.setValue(int(s.seed))
         self.align.setChecked(bool(s.align))
         self.max_tri.setValue(int(s.max_scan_triangles))
@@ -286,7 +282,7 @@ class SettingsPanel(QWidget):
             s.select = None
             s.validate()
             bbm = {m: {k: (float(v[0]), float(v[1])) for k, v in b.items()}
-                   for m, b in doc.get("bounds_by_method", {}).items() if m in pipeline.METHODS}
+                   for m, b in doc.get("bounds_by_method", {}).items() if m in METHODS}
         except (ValueError, TypeError, KeyError, AttributeError, InputError):
             return False
         self._bounds_by_method = bbm

@@ -252,13 +252,14 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------- parser
 def _add_inspect_options(p: argparse.ArgumentParser) -> None:
-    from .pipeline import DEFAULT_METHOD, METHODS
+    from .registration.methods import DEFAULT_METHOD, METHODS
 
     p.add_argument("-o", "--output", required=True, help="output directory (created)")
-    p.add_argument("--method", choices=METHODS, default=DEFAULT_METHOD,
+    p.add_argument("--method", choices=list(METHODS), default=DEFAULT_METHOD,
                    help=f"registrar and objectives (default {DEFAULT_METHOD})")
     p.add_argument("--evals", type=int, default=None,
-                   help="black-box evaluation budget (default 20 for sheet, 50 for bofr2 and bofr1)")
+                   help="black-box evaluation budget (default: " + ", ".join(
+                       f"{m.default_evals} for {m.name}" for m in METHODS.values()) + ")")
     p.add_argument("--tolerance", type=float, default=1.0, help="profile tolerance, mm (default 1.0)")
     p.add_argument("--noise", type=float, default=0.025, help="scanner noise / QoS threshold, mm (default 0.025)")
     p.add_argument("--w", type=float, default=0.1, help="CPD outlier weight in [0, 1) (default 0.1)")

@@ -37,16 +37,11 @@ from .errors import InputError
 from .mesh import Mesh
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery
+from .registration.base import Registrar
+from .registration.methods import DEFAULT_METHOD, METHODS, get_method
+from .registration.methods import make_registrar as _make_registrar
 
 RESULT_FORMAT = "bofr-inspect-result"
-METHODS = ("sheet", "bofr2", "bofr1")
-DEFAULT_METHOD = "sheet"
-DEFAULT_EVALS = {"sheet": 20, "bofr2": 50, "bofr1": 50}
-"""Default search budget per method: the paper's 50 for CPD; 20 for the sheet
-registrar, whose two parameters are well behaved (measured on case A1 with
-benchmarks/accuracy.py: the 20- and 50-evaluation searches select the same
-member, stiffness 3e3 and boundary 3.98, in 13.5 and 15.9 s; on case D the 20
-evaluations take 54 s of the 90 s budget)."""
 
 
 @dataclass
@@ -59,7 +54,8 @@ class InspectionSettings:
         ``"sheet"`` (default), ``"bofr2"`` or ``"bofr1"``; see the module docstring.
     evals : int or None
         Black-box evaluation budget of the search; None takes the method's
-        default (:data:`DEFAULT_EVALS`: 50 for CPD as in the paper, 20 for sheet).
+        default (:data:`bofr_core.registration.METHODS`: 50 for CPD as in the paper,
+        20 for sheet).
     tolerance : float
         Overall profile tolerance, mm (the paper's virtual cases: 1.0).
     noise : float
@@ -109,12 +105,11 @@ class InspectionSettings:
 
     def __post_init__(self) -> None:
         if self.evals is None:
-            self.evals = DEFAULT_EVALS.get(self.method, 50)
+            self.evals = METHODS[self.method].default_evals if self.method in METHODS else 50
 
     def validate(self) -> None:
         """Raise InputError naming the first unusable setting."""
-        if self.method not in METHODS:
-            raise InputError(f"unknown method {self.method!r}: choose one of {', '.join(METHODS)}")
+        get_method(self.method)
         if not (1 <= int(self.evals) <= 10_000):
             raise InputError(f"--evals must be between 1 and 10000, got {self.evals}")
         for name in ("tolerance", "noise"):
@@ -243,48 +238,20 @@ def load_mesh(path: Path | str) -> tuple[Mesh, InputInfo]:
     return mesh, info
 
 
-def make_registrar(settings: InspectionSettings) -> Any:
+def make_registrar(settings: InspectionSettings) -> Registrar:
     """The registrar of ``settings.method``, with bounds overridden as asked."""
-    if settings.method == "sheet":
-        from .registration.sheet import SheetRegistrar
-
-        reg = SheetRegistrar()
-    else:
-        from .registration.cpd_registrar import CPDRegistrar
-
-        reg = CPDRegistrar(w=settings.w)
-    if settings.bounds:
-        names = {p.name for p in reg.parameters}
-        unknown = set(settings.bounds) - names
-        if unknown:
-            raise InputError(
-                f"unknown search parameter(s) {', '.join(sorted(unknown))} for method {settings.method}: "
-                f"its parameters are {', '.join(sorted(names))}"
-            )
-        params = []
-        for p in reg.parameters:
-            if p.name in settings.bounds:
-                lo, hi = settings.bounds[p.name]
-                if not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-                    raise InputError(f"bounds of {p.name} must satisfy 0 < lower < upper, got ({lo}, {hi})")
-                p = p.with_bounds(float(lo), float(hi))
-            params.append(p)
-        reg.parameters = tuple(params)
-    return reg
+    return _make_registrar(settings.method, w=settings.w, bounds=settings.bounds)
 
 
 def search_settings(settings: InspectionSettings) -> Any:
     """The search's settings derived from the inspection's."""
     from .search import SearchSettings
 
-    cpd = settings.method in ("bofr2", "bofr1")
+    m = get_method(settings.method)
     return SearchSettings(
-        # CPD evaluations cost about 1 s each: with NOMAD's model searches off
-        # and blocks of 4 poll points both cores work (measured on case A1 with
-        # 50 evaluations: 31-34 s instead of 48 s, the same selected member).
-        block_size=4 if cpd else 2,
-        model_search=not cpd,
-        method="bofr1" if settings.method == "bofr1" else "bofr2",
+        block_size=m.block_size,
+        model_search=m.model_search,
+        method=m.name,
         budget=int(settings.evals),
         seed=int(settings.seed),
         noise=float(settings.noise),

@@ -35,12 +35,14 @@ from typing import Any, Optional, Sequence
 import numpy as np
 
 from bofr_core import __version__
+from bofr_core.registration import METHODS
 
-METHOD_NAMES = {
-    "sheet": "thin-sheet registrar (bending free, stretch penalised)",
-    "bofr2": "BOFR-2: nonrigid CPD, objectives Hausdorff / strain, QoS selection",
-    "bofr1": "BOFR-1: nonrigid CPD, objectives Hausdorff / stretch",
-}
+
+def _method_description(name: str) -> str:
+    """The registry's one-line description of a method ('' if unknown)."""
+    m = METHODS.get(name)
+    return m.description if m else ""
+
 
 CRITERION_LABELS = {
     "hausdorff": "Hausdorff distance (mm)",
@@ -418,7 +420,7 @@ def header_table(insp: Any, part_name: str, operator: str, created: str) -> Tabl
         ["Operator", operator or ""],
         ["Software", f"BOFR Inspect {__version__} (Python {platform.python_version()}, "
                      f"{sys.platform}); units mm"],
-        ["Method", f"{insp.settings.method}: {METHOD_NAMES.get(insp.settings.method, '')}"],
+        ["Method", f"{insp.settings.method}: {_method_description(insp.settings.method)}"],
         ["Tolerance", f"profile {float(insp.settings.tolerance):.3f} mm (zone ±"
                       f"{0.5 * float(insp.settings.tolerance):.3f} mm), hole position Ø"
                       f"{float(insp.defects.position_tolerance):.3f} mm"],
@@ -449,7 +451,7 @@ def settings_table(insp: Any) -> Table:
                            if s.elastic_limit else "no")],
         ["Workers", str(s.workers)],
     ]
-    if s.method in ("bofr1", "bofr2"):
+    if s.method in METHODS and METHODS[s.method].uses_outlier_weight:
         rows.insert(2, ["CPD outlier weight w", f"{s.w:g}"])
     if s.select is not None:
         rows.append(["Member chosen by the user", f"evaluation {s.select}"])
@@ -465,7 +467,7 @@ def registration_table(insp: Any) -> Table:
     crit = insp.criteria
     docs = {p.get("name"): p for p in (sr.parameters or [])}
     rows: list[list[str]] = [
-        ["Method", insp.settings.method, METHOD_NAMES.get(insp.settings.method, "")],
+        ["Method", insp.settings.method, _method_description(insp.settings.method)],
         ["Selected member", f"evaluation {insp.selected} of {len(sr.evaluations)}",
          sr.selection_reason or ""],
     ]

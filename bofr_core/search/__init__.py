@@ -109,6 +109,7 @@ from ..mesh import Mesh
 from ..progress import CancelToken, Progress, ProgressCallback, emit
 from ..proximity import SurfaceQuery
 from ..registration.base import Parameter, Registrar
+from ..registration.methods import SMALLEST_SECOND, apply_bounds, get_method
 
 SEED = 0
 """Default NOMAD seed: the same front every time."""
@@ -122,12 +123,6 @@ AL7050_T7451_YIELD_MPA = 469.0
 AL7050_T7451_YOUNGS_MPA = 71_700.0
 """Young's modulus of Al 7050-T7451, MPa (71.7 GPa, average of tension and compression)."""
 
-METHOD_OBJECTIVES: dict[str, tuple[str, str]] = {
-    "bofr2": ("hausdorff", "strain"),
-    "sheet": ("hausdorff", "strain"),
-    "bofr1": ("hausdorff", "stretch"),
-}
-"""Default objective pair of each method."""
 
 CRITERIA_NAMES = ("hausdorff", "strain", "stretch", "qos")
 """Criteria an objective may name."""
@@ -301,7 +296,7 @@ class SearchSettings:
         """The objective pair in use."""
         if self.objectives is not None:
             return (str(self.objectives[0]), str(self.objectives[1]))
-        return METHOD_OBJECTIVES[self.method]
+        return get_method(self.method).objectives
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready copy."""
@@ -446,10 +441,9 @@ def _compact(indices: Sequence[int]) -> str:
 
 
 def _method_objectives(method: str, objectives: Optional[Sequence[str]]) -> tuple[str, str]:
-    if method not in METHOD_OBJECTIVES:
-        raise InputError(f"search method {method!r} is unknown; use one of {sorted(METHOD_OBJECTIVES)}")
     if objectives is None:
-        return METHOD_OBJECTIVES[method]
+        return get_method(method).objectives
+    get_method(method)
     return (str(objectives[0]), str(objectives[1]))
 
 
@@ -518,7 +512,7 @@ def select_member(
         if i not in by_index:
             raise InputError(f"Pareto index {i} is not among the evaluations")
     k = len(front)
-    if method == "bofr1":
+    if get_method(method).selection == SMALLEST_SECOND:
         vals = np.array([by_index[i].value(obj[1]) for i in front])
         j = int(np.argmin(vals))  # first minimum: lowest index on ties
         name = obj[1]
@@ -565,27 +559,7 @@ def _search_parameters(registrar: Any, settings: SearchSettings) -> list[Paramet
     clash = reserved.intersection(names)
     if clash:
         raise InputError(f"registrar parameter names {sorted(clash)} clash with evaluation record keys")
-    if settings.bounds is not None:
-        if not isinstance(settings.bounds, dict):
-            raise InputError("settings.bounds must be a dict {parameter name: (lower, upper)}")
-        unknown = set(settings.bounds) - set(names)
-        if unknown:
-            raise InputError(f"bounds given for unknown parameters {sorted(unknown)}; the registrar has {names}")
-        out = []
-        for p in params:
-            if p.name not in settings.bounds:
-                out.append(p)
-                continue
-            try:
-                lo, hi = settings.bounds[p.name]
-            except (TypeError, ValueError):
-                raise InputError(f"bounds for {p.name} must be a pair (lower, upper)") from None
-            if not (_is_real(lo) and _is_real(hi) and float(lo) < float(hi)):
-                raise InputError(f"bounds for {p.name} must be finite numbers with lower < upper, got ({lo}, {hi})")
-            if p.log and float(lo) <= 0:
-                raise InputError(f"bounds for {p.name} (log scale) need lower > 0, got {lo}")
-            out.append(p.with_bounds(float(lo), float(hi)))
-        params = out
+    params = list(apply_bounds(params, settings.bounds))
     for p in params:
         if not (math.isfinite(p.lower) and math.isfinite(p.upper) and p.lower < p.upper):
             raise InputError(f"parameter {p.name}: bounds ({p.lower}, {p.upper}) are not finite and increasing")
@@ -595,8 +569,7 @@ def _search_parameters(registrar: Any, settings: SearchSettings) -> list[Paramet
 def validate_settings(settings: SearchSettings) -> None:
     """Check every setting's type and range; raise :class:`InputError` naming the bad one."""
     s = settings
-    if s.method not in METHOD_OBJECTIVES:
-        raise InputError(f"search method {s.method!r} is unknown; use one of {sorted(METHOD_OBJECTIVES)}")
+    get_method(s.method)
     if not _is_int(s.budget) or not (1 <= s.budget <= _MAX_BUDGET):
         raise InputError(f"search budget must be an integer in [1, {_MAX_BUDGET}], got {s.budget!r}")
     if not _is_int(s.seed) or not (0 <= s.seed <= 2**31 - 1):

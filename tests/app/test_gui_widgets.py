@@ -18,6 +18,7 @@ from app.settings_panel import SettingsPanel, registrar_parameters
 from bofr_core import pipeline
 from bofr_core.errors import Cancelled, InputError
 from bofr_core.progress import Progress
+from bofr_core.registration import METHODS
 
 
 # ---------------------------------------------------------------------- Pareto plot
@@ -156,7 +157,7 @@ def test_restore_ignores_garbage(qtbot, store):
 def test_bounds_follow_the_method(qtbot):
     p = SettingsPanel()
     qtbot.addWidget(p)
-    for m in pipeline.METHODS:
+    for m in METHODS:
         params = registrar_parameters(m)
         p.method.setCurrentIndex(p.method.findData(m))
         if params is None:
