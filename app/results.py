@@ -16,6 +16,7 @@ import numpy as np
 
 from bofr_core import pipeline
 from bofr_core.errors import BofrError
+from bofr_core.files import to_json
 from bofr_core.mesh import Mesh
 
 
@@ -143,9 +144,9 @@ def write_registered(insp: pipeline.Inspection, path: Path) -> dict[str, Path]:
 
 def write_result_json(insp: pipeline.Inspection, path: Path) -> dict[str, Path]:
     """The inspection's result document (the CLI's ``result.json``)."""
-    from bofr_core.io import atomic_write_text
+    from bofr_core.files import atomic_write_text
 
-    atomic_write_text(path, pipeline.to_json(pipeline.result_dict(insp)))
+    atomic_write_text(path, to_json(pipeline.result_dict(insp)))
     return {"result": path}
 
 

@@ -69,6 +69,7 @@ from typing import Any, Optional
 import numpy as np
 
 from .errors import InputError
+from .files import jsonable
 from .mesh import Mesh
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import ClosestPoints, SurfaceQuery
@@ -186,7 +187,7 @@ class AlignmentResult:
             "runner_up_angle_deg": None if self.runner_up_angle_deg is None else float(self.runner_up_angle_deg),
             "rms_mm": float(self.rms_mm),
             "median_mm": float(self.median_mm),
-            "hypotheses": [_jsonable(h) for h in self.hypotheses],
+            "hypotheses": [jsonable(h) for h in self.hypotheses],
         }
 
 
@@ -203,19 +204,6 @@ class AlignmentResult:
             runner_up_angle_deg=d.get("runner_up_angle_deg"), hypotheses=list(d.get("hypotheses", [])),
             rms_mm=f(d.get("rms_mm")), median_mm=f(d.get("median_mm")),
         )
-
-
-def _jsonable(obj: Any) -> Any:
-    """Recursively turn numpy scalars/arrays into plain Python values."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 # ---------------------------------------------------------------------------- transforms

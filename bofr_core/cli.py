@@ -73,8 +73,9 @@ def cmd_register(args: argparse.Namespace) -> int:
     from .align import AlignmentResult, align_rigid
     from .registration.cpd import nonrigid_cpd
     from .criteria import evaluate
-    from .io import atomic_write_text, write_mesh
-    from .pipeline import load_mesh, to_json
+    from .files import atomic_write_text, to_json
+    from .io import write_mesh
+    from .pipeline import load_mesh
     from .proximity import SurfaceQuery
 
     out = Path(args.output)

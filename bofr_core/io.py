@@ -23,7 +23,6 @@ from __future__ import annotations
 import os
 import re
 import struct
-import tempfile
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,6 +31,7 @@ from typing import Iterator, Mapping, Optional, Union
 import numpy as np
 
 from .errors import InputError
+from .files import atomic_write_bytes
 from .mesh import Mesh
 
 PathLike = Union[str, os.PathLike]
@@ -40,7 +40,6 @@ READ_FORMATS = (".stl", ".off", ".ply", ".obj", ".vtk", ".vtp")
 WRITE_FORMATS = (".ply", ".stl", ".off")
 MIN_SIZE_MM = 5.0  # smaller parts are most likely in metres or inches
 MAX_SIZE_MM = 20_000.0  # larger parts are most likely in micrometres
-_CHUNK = 1 << 20
 
 
 @dataclass
@@ -794,58 +793,3 @@ def _off_bytes(mesh: Mesh, comment: str) -> bytes:
     lines += [f"{x!r} {y!r} {z!r}" for x, y, z in mesh.vertices.tolist()]
     lines += [f"3 {a} {b} {c}" for a, b, c in mesh.faces.tolist()]
     return ("\n".join(lines) + "\n").encode("utf-8")
-
-
-def _umask() -> int:
-    try:  # reading the umask without changing it (os.umask would race with threads)
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("Umask:"):
-                    return int(line.split()[1], 8)
-    except (OSError, ValueError):
-        pass
-    return 0o022
-
-
-def atomic_write_bytes(path: PathLike, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically.
-
-    The bytes go to a temporary file in the same directory, are flushed to
-    disk, then replace ``path`` in one ``os.replace``. On any failure the
-    temporary file is removed and an existing ``path`` is left untouched.
-
-    Raises
-    ------
-    InputError
-        The file cannot be written (missing folder, permissions, disk full).
-    """
-    p = Path(path)
-    try:
-        mode = p.stat().st_mode & 0o7777 if p.is_file() else 0o666 & ~_umask()
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    except OSError as e:
-        raise InputError(f"{p}: cannot write the file ({e.strerror}); check that the folder exists "
-                         "and is writable") from e
-    try:
-        with os.fdopen(fd, "wb") as f:
-            view = memoryview(data)
-            for i in range(0, len(view), _CHUNK):
-                f.write(view[i:i + _CHUNK])
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, mode)
-        os.replace(tmp, p)
-    except BaseException as e:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        if isinstance(e, OSError):
-            raise InputError(f"{p}: writing failed ({e.strerror or e}); any previous version of the "
-                             "file is unchanged") from e
-        raise
-
-
-def atomic_write_text(path: PathLike, text: str, encoding: str = "utf-8") -> None:
-    """Write ``text`` to ``path`` atomically (see :func:`atomic_write_bytes`); no newline translation."""
-    atomic_write_bytes(path, text.encode(encoding))

@@ -34,6 +34,7 @@ import numpy as np
 
 from . import __version__
 from .errors import InputError
+from .files import to_json
 from .mesh import Mesh
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery
@@ -456,37 +457,6 @@ def result_dict(insp: Inspection) -> dict[str, Any]:
     return d
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def to_json(d: dict[str, Any]) -> str:
-    """Strict JSON (NaN and Inf become null) with stable key order."""
-
-    def clean(x: Any) -> Any:
-        if isinstance(x, float) or isinstance(x, np.floating):
-            return float(x) if np.isfinite(x) else None
-        if isinstance(x, dict):
-            return {str(k): clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        if isinstance(x, np.ndarray):
-            return clean(x.tolist())
-        if isinstance(x, np.integer):
-            return int(x)
-        if isinstance(x, np.bool_):
-            return bool(x)
-        return x
-
-    return json.dumps(clean(d), indent=1, default=_json_default, allow_nan=False) + "\n"
-
-
 def point_data(insp: Inspection) -> dict[str, np.ndarray]:
     """Per-vertex arrays written as properties of ``registered.ply``."""
     df = insp.defects
@@ -515,7 +485,8 @@ def write_outputs(insp: Inspection, outdir: Path | str, *, inputs: tuple[Path | 
     dict
         Name -> path of every file written.
     """
-    from .io import atomic_write_bytes, atomic_write_text, write_mesh
+    from .files import atomic_write_bytes, atomic_write_text
+    from .io import write_mesh
 
     out = Path(outdir)
     if out.exists() and not out.is_dir():

@@ -1229,18 +1229,6 @@ def subdivided(case: Case, n_vertices: int = 200_000, seed: int = 1) -> Case:
 
 
 # ====================================================================== files
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
     """Write a case beside its truth.
 
@@ -1261,7 +1249,8 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
     dict of str to Path
         ``"cad"``, ``"scan"``, ``"manufactured"``, ``"truth"``, ``"arrays"``.
     """
-    from .io import atomic_write_bytes, atomic_write_text, write_mesh
+    from .files import atomic_write_bytes, atomic_write_text, to_json
+    from .io import write_mesh
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
@@ -1282,8 +1271,8 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
         defects=[dict(id=df.id, kind=df.kind, zone=df.zone, amplitude_mm=df.amplitude_mm, params=df.params)
                  for df in case.defects],
         kda=case.kda, defect_vertex_ids=case.defect_vertex_ids)
-    atomic_write_text(paths["truth"], json.dumps(_jsonable(truth), indent=1) + "\n")
-    atomic_write_text(paths["zones"], json.dumps(_jsonable(contour_zones(case))) + "\n")
+    atomic_write_text(paths["truth"], to_json(truth))
+    atomic_write_text(paths["zones"], to_json(contour_zones(case), indent=None))
     buf = _io.BytesIO()
     np.savez_compressed(buf, kda=case.kda, noise=case.noise, manufactured_normals=case.manufactured_normals,
                         scan_normals=case.scan_normals, pose=case.pose,

@@ -86,7 +86,7 @@ def write_report(
         The output directory is a file, or a report file would overwrite an
         input mesh, or a file cannot be written.
     """
-    from bofr_core.io import atomic_write_bytes, atomic_write_text
+    from bofr_core.files import atomic_write_bytes, atomic_write_text
 
     from .deviations import deviations_csv
     from .html import build_html

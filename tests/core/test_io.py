@@ -13,7 +13,8 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from bofr_core.errors import InputError
-from bofr_core.io import (ValidationReport, atomic_write_bytes, atomic_write_text, read_mesh,
+from bofr_core.files import atomic_write_bytes, atomic_write_text
+from bofr_core.io import (ValidationReport, read_mesh,
                           write_mesh)
 from bofr_core.mesh import Mesh
 
@@ -336,7 +337,7 @@ def test_atomic_write_interrupted_mid_write(tmp_path, monkeypatch):
                 raise KeyboardInterrupt  # not an OSError: must propagate unchanged
             return self.f.write(b)
 
-    monkeypatch.setattr("bofr_core.io._CHUNK", 4)
+    monkeypatch.setattr("bofr_core.files._CHUNK", 4)
     monkeypatch.setattr(os, "fdopen", lambda *a, **k: Flaky(real_fdopen(*a, **k)))
     with pytest.raises(KeyboardInterrupt):
         atomic_write_text(p, '{"a": 1}')
