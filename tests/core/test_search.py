@@ -426,7 +426,7 @@ def test_deterministic_and_serial_equals_parallel(problem):
 
 def test_threads_hint_fills_idle_cores(problem):
     """Jobs past a block's last full round of workers get every worker's threads."""
-    from bofr_core.search import _threads_per_job
+    from bofr_core.search._pool import _threads_per_job
 
     assert _threads_per_job(1, 2) == [2]
     assert _threads_per_job(2, 2) == [1, 1]
@@ -609,7 +609,7 @@ def test_subprocess_guard_sees_a_nomad_crash_and_leaves_no_workers():
     pool workers, which die with their parent), not pytest."""
     code = CHILD.format(root=ROOT, path=os.path.abspath(__file__)).replace(
         "from bofr_core.search import run_search, SearchSettings",
-        "import bofr_core.search as S\n_o = S.nomad_parameters\n"
+        "import bofr_core.search.run as S\n_o = S.nomad_parameters\n"  # the name run_search calls
         "S.nomad_parameters = lambda *a: _o(*a) + ['MEGA_SEARCH_POLL yes']\n"
         "from bofr_core.search import run_search, SearchSettings")
     t0 = time.perf_counter()

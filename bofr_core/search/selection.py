@@ -1,0 +1,172 @@
+"""Pareto front and selection
+===========================
+
+BOFR Step 5: the non-dominated evaluations of a search and the optimality
+heuristic (paper Eq. 7, Sections 2.4 and 4) that picks one of them, or the
+user's choice.
+"""
+from __future__ import annotations
+
+from typing import Optional, Sequence
+
+import numpy as np
+
+from ..errors import InputError
+from ..registration.methods import SMALLEST_SECOND, get_method
+from .records import Evaluation, SearchSettings
+
+_LABELS = {"hausdorff": "Hausdorff", "strain": "strain", "stretch": "stretch", "qos": "QoS"}
+_UNITS = {"hausdorff": " mm", "strain": "", "stretch": " mm", "qos": " %"}
+
+
+def pareto_front(values: np.ndarray, ok: np.ndarray) -> list[int]:
+    """Indices of the non-dominated rows (minimisation).
+
+    Parameters
+    ----------
+    values : ndarray, shape (k, 2)
+        Objective values per evaluation.
+    ok : ndarray, shape (k,), bool
+        Rows allowed on the front (successful and feasible); rows with
+        non-finite values are excluded too.
+
+    Returns
+    -------
+    list of int
+        Ascending indices of rows that no other allowed row dominates (``<=``
+        in both objectives and ``<`` in one). Identical rows are all kept.
+    """
+    v = np.asarray(values, dtype=np.float64).reshape(-1, 2)
+    allowed = np.asarray(ok, dtype=bool).reshape(-1) & np.all(np.isfinite(v), axis=1)
+    if allowed.shape[0] != v.shape[0]:
+        raise ValueError(f"values has {v.shape[0]} rows but ok has {allowed.shape[0]}")
+    idx = np.flatnonzero(allowed)
+    if idx.size == 0:
+        return []
+    w = v[idx]
+    le = np.all(w[:, None, :] <= w[None, :, :], axis=2)  # le[j, i]: j <= i everywhere
+    lt = np.any(w[:, None, :] < w[None, :, :], axis=2)
+    dominated = np.any(le & lt, axis=0)
+    return [int(i) for i in idx[~dominated]]
+
+
+def _compact(indices: Sequence[int]) -> str:
+    """``[0, 1, 2, 5, 7, 8]`` -> ``"0-2, 5, 7-8"``."""
+    out: list[str] = []
+    s = sorted(indices)
+    i = 0
+    while i < len(s):
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
+            j += 1
+        out.append(str(s[i]) if i == j else f"{s[i]}-{s[j]}")
+        i = j + 1
+    return ", ".join(out) if out else "none"
+
+
+def _method_objectives(method: str, objectives: Optional[Sequence[str]]) -> tuple[str, str]:
+    if objectives is None:
+        return get_method(method).objectives
+    get_method(method)
+    return (str(objectives[0]), str(objectives[1]))
+
+
+def select_member(
+    evaluations: Sequence[Evaluation],
+    pareto: Sequence[int],
+    method: str,
+    index: Optional[int] = None,
+    *,
+    objectives: Optional[Sequence[str]] = None,
+) -> tuple[int, str]:
+    """Choose one evaluation: the optimality heuristic (Step 5) or a given index.
+
+    Rules
+    -----
+    * ``index`` given: that evaluation, which must be ok (any ok evaluation,
+      on the front or not).
+    * ``bofr2`` / ``sheet`` (paper Eq. 7 and Section 2.4): each front member
+      becomes the point (obj1, obj2, QoS) -- (Hausdorff, strain, QoS) by
+      default. Each axis is normalised over the front members as
+      ``(v - min) / (max - min)`` (0 for every member when ``max == min``);
+      the member with the smallest Euclidean norm of the normalised point is
+      chosen; exact ties go to the lowest index.
+    * ``bofr1`` (paper Section 4): the front member with the smallest second
+      objective (stretch); ties go to the lowest index.
+
+    Parameters
+    ----------
+    evaluations : sequence of Evaluation
+    pareto : sequence of int
+        Front indices (see :func:`pareto_front`).
+    method : str
+        ``"bofr2"``, ``"sheet"`` or ``"bofr1"``.
+    index : int, optional
+        Explicit choice.
+    objectives : pair of str, optional
+        The objective pair, when not the method's default.
+
+    Returns
+    -------
+    (int, str)
+        The chosen index and a one-line reason.
+
+    Raises
+    ------
+    InputError
+        Unknown method, invalid ``index`` (the message lists the valid ones),
+        or an empty front.
+    """
+    obj = _method_objectives(method, objectives)
+    by_index = {int(e.index): e for e in evaluations}
+    front = sorted(int(i) for i in pareto)
+    if index is not None:
+        valid = sorted(i for i, e in by_index.items() if e.ok)
+        if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or int(index) not in valid:
+            raise InputError(
+                f"select={index!r} is not a successful evaluation; valid indices: {_compact(valid)}"
+            )
+        i = int(index)
+        where = "a Pareto front member" if i in front else "not on the Pareto front"
+        feas = "" if by_index[i].feasible else ", infeasible"
+        return i, f"chosen by the user: evaluation {i} ({where}{feas})"
+    if not front:
+        raise InputError("no Pareto front member to select from (no successful feasible evaluation)")
+    for i in front:
+        if i not in by_index:
+            raise InputError(f"Pareto index {i} is not among the evaluations")
+    k = len(front)
+    if get_method(method).selection == SMALLEST_SECOND:
+        vals = np.array([by_index[i].value(obj[1]) for i in front])
+        j = int(np.argmin(vals))  # first minimum: lowest index on ties
+        name = obj[1]
+        return front[j], (
+            f"smallest {_LABELS.get(name, name)} among {k} front member{'s' if k != 1 else ''} "
+            f"(BOFR-1 heuristic): {vals[j]:.4g}{_UNITS.get(name, '')}"
+        )
+    axes = list(dict.fromkeys([obj[0], obj[1], "qos"]))
+    pts = np.array([[by_index[i].value(a) for a in axes] for i in front], dtype=np.float64)
+    lo = pts.min(axis=0)
+    rng = pts.max(axis=0) - lo
+    norm = np.divide(pts - lo, rng, out=np.zeros_like(pts), where=rng > 0)
+    dist = np.sqrt(np.sum(norm**2, axis=1))
+    j = int(np.argmin(dist))
+    label = ", ".join(_LABELS.get(a, a) for a in axes)
+    if k == 1:
+        return front[0], f"the only Pareto front member (normalised ({label}) distance 0)"
+    return front[j], (
+        f"nearest the origin of the normalised ({label}) space among {k} front members: "
+        f"distance {dist[j]:.3g}"
+    )
+
+
+def recommend(evaluations: Sequence[Evaluation], front: Sequence[int], settings: SearchSettings,
+              objectives: tuple[str, str]) -> tuple[Optional[int], str]:
+    """The heuristic's choice on ``front`` and why, or None and why nothing could be chosen."""
+    if front:
+        return select_member(evaluations, front, settings.method, objectives=objectives)
+    if not any(e.ok for e in evaluations):
+        return None, "nothing selected: no evaluation succeeded"
+    return None, (f"nothing selected: every successful evaluation exceeds the elastic strain limit "
+                  f"{settings.strain_limit:.4g} (yield {settings.yield_strength_mpa:g} MPa / "
+                  f"E {settings.youngs_modulus_mpa:g} MPa)")
