@@ -3,17 +3,32 @@
 
 :class:`Mesh` is the one geometric type of the core: vertices in millimetres
 and triangles indexing them. It is a light immutable-by-convention container;
-derived quantities (edges, normals, boundary loops) are computed on demand and
-cached.
+derived quantities (edges, half-edges, normals, boundary tables and loops) are
+computed on demand and cached.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import scipy.sparse as sp
+
+from .errors import InputError
+
+
+class BoundaryHalfEdges(NamedTuple):
+    """Each boundary edge of a mesh once, as its one face runs it (the face is on
+    the left for counter-clockwise faces), in :attr:`Mesh.half_edges` order.
+
+    Row ``r`` is edge ``s = slots[r]`` of face ``f = faces[r]``:
+    ``edges[r] = (mesh.faces[f, s], mesh.faces[f, (s + 1) % 3])``.
+    """
+
+    edges: np.ndarray  # (k, 2) int64: oriented vertex pairs
+    faces: np.ndarray  # (k,) int64: the face of each
+    slots: np.ndarray  # (k,) int64: the edge's place 0..2 in its face
 
 
 @dataclass(eq=False)
@@ -54,7 +69,8 @@ class Mesh:
         """A new mesh with the same faces and (optionally) new vertices, shape (n, 3)."""
         v = self.vertices.copy() if vertices is None else np.asarray(vertices, dtype=np.float64)
         if v.shape != self.vertices.shape:
-            raise ValueError(f"vertices shape {v.shape} != {self.vertices.shape}")
+            raise InputError(f"mesh {self.name!r}: new vertices have shape {v.shape}, expected "
+                             f"{self.vertices.shape} (one row per vertex of the mesh)")
         return Mesh(v, self.faces.copy(), self.name if name is None else name)
 
     @property
@@ -70,15 +86,25 @@ class Mesh:
 
     # ------------------------------------------------------------------ topology
     @cached_property
+    def half_edges(self) -> np.ndarray:
+        """Oriented half-edges, shape (3m, 2), read-only.
+
+        Row ``s * m + i`` is edge ``s`` of face ``i``:
+        ``(faces[i, s], faces[i, (s + 1) % 3])``.
+        """
+        f = self.faces
+        he = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        he.flags.writeable = False
+        return he
+
+    @cached_property
     def _edge_table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Unique edges, the edge of every half-edge, and faces per edge.
 
         Edges are encoded as one int64 key ``i * n + j`` (i < j) so that
         uniqueness is a 1-D sort, not a row-wise ``np.unique(axis=0)``.
         """
-        f = self.faces
-        e = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        e.sort(axis=1)
+        e = np.sort(self.half_edges, axis=1)
         n = max(self.n_vertices, 1)
         key = e[:, 0] * n + e[:, 1]
         uniq, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
@@ -106,8 +132,26 @@ class Mesh:
 
     @cached_property
     def boundary_edges(self) -> np.ndarray:
-        """Edges used by exactly one face, shape (b, 2)."""
+        """Edges used by exactly one face, shape (b, 2), each row sorted, in :attr:`edges` order."""
         return self.edges[self.edge_face_count == 1]
+
+    @cached_property
+    def boundary_vertices(self) -> np.ndarray:
+        """Vertices on a boundary edge, ascending, int64, shape (k,), read-only."""
+        bv = np.unique(self.boundary_edges.ravel())
+        bv.flags.writeable = False
+        return bv
+
+    @cached_property
+    def boundary_half_edges(self) -> "BoundaryHalfEdges":
+        """Oriented boundary half-edges with their faces (:class:`BoundaryHalfEdges`), read-only."""
+        _, inv, counts = self._edge_table
+        rows = np.flatnonzero(counts[inv] == 1)
+        m = max(self.n_faces, 1)
+        out = BoundaryHalfEdges(self.half_edges[rows], rows % m, rows // m)
+        for a in out:
+            a.flags.writeable = False
+        return out
 
     @cached_property
     def boundary_loops(self) -> list[np.ndarray]:
@@ -117,10 +161,7 @@ class Mesh:
         ordered; vertices where several loops touch are handled by walking each
         half-edge once.
         """
-        f = self.faces
-        he = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-        _, inv, counts = self._edge_table
-        bnd = he[counts[inv] == 1]
+        bnd = self.boundary_half_edges.edges
         nxt: dict[int, list[int]] = {}
         for a, b in bnd:
             nxt.setdefault(int(a), []).append(int(b))

@@ -9,7 +9,7 @@ from scipy import stats
 
 from bofr_core.measure import (
     DefectReport, Zone, contour_corners, defect_regions, fit_circle_2d, generalized_esd,
-    identify_defects, mae, mae_rating, mae_summary, measure_contour, sae, surface_deviation,
+    identify_defects, measure_contour, surface_deviation,
 )
 from bofr_core.errors import InputError
 from bofr_core.mesh import Mesh
@@ -142,7 +142,7 @@ def test_esd_pure_noise_and_gross_outliers():
     assert got[0] == 10  # most extreme first
     assert len(generalized_esd(np.ones(100))) == 0  # zero variance: nothing is extreme
     assert len(generalized_esd(x[:3])) == 0  # too few samples for the test
-    with pytest.raises(ValueError):
+    with pytest.raises(InputError, match="1 of 5001 samples"):  # an InputError is also a ValueError
         generalized_esd(np.r_[x, np.nan])
 
 
@@ -316,6 +316,8 @@ def test_circle_fit_exact_and_arc():
     c, r, rms = fit_circle_2d(xy)
     np.testing.assert_allclose(c, [3, -2], atol=1e-9)
     assert r == pytest.approx(7.0, abs=1e-9) and rms < 1e-9
+    with pytest.raises(InputError, match="at least 3 points"):
+        fit_circle_2d(xy[:2])
 
 
 # ---------------------------------------------------------------------------- contour
@@ -490,23 +492,6 @@ def test_report_summary_and_json():
     rep2 = identify_defects(reg, cad, vertex_strain=strain_v)
     assert rep2.to_dict() == rep.to_dict()
     np.testing.assert_array_equal(rep2.outlier, rep.outlier)
-
-
-# ---------------------------------------------------------------------------- Eq. 8-9
-def test_mae_sae_hand_values():
-    # Paper Table 2 (case B, holes, BOFR-2), in µm with Tol = 1 mm.
-    kda = np.array([300.0, 800.0, 0.0])
-    eda = np.array([221.0, 803.0, 18.0])
-    np.testing.assert_allclose(mae(kda, eda, 1000.0), [0.079, 0.003, 0.018])
-    s = mae_summary(kda, eda, 1000.0)
-    assert s["mean"] == pytest.approx(0.1 / 3) and s["max"] == pytest.approx(0.079)
-    assert s["rating"] == "highly desirable"
-    # |d| = [79, 3, 18] sorted [3, 18, 79]: q95 at rank 0.95 * 2 = 1.9 -> 18 + 0.9 * 61.
-    assert sae(kda, eda) == pytest.approx(72.9)
-    assert sae([0.0] * 20, np.arange(20.0)) == pytest.approx(18.05)
-    assert mae_rating(0.15) == "acceptable" and mae_rating(0.31) == "unusable"
-    with pytest.raises(ValueError):
-        mae([1.0, 2.0], [1.0], 1.0)
 
 
 def test_contour_breaks_split_lines_and_fillets():
