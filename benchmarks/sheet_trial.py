@@ -1,7 +1,7 @@
 """Thin-sheet registrar trial
 =========================
 
-Runs :class:`bofr_core.sheet.SheetRegistrar` on the synthetic cases of
+Runs :class:`bofr_core.registration.sheet.SheetRegistrar` on the synthetic cases of
 :mod:`bofr_core.synthetic` (known truth) and prints, per case and parameter
 point, the registration error against the truth and the defect errors a
 detector would see:

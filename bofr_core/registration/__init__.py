@@ -2,9 +2,9 @@
 ============
 
 The flexible registrars behind one small interface (:mod:`.base`): the
-paper's nonrigid Coherent Point Drift (:mod:`.cpd`, :mod:`.cpd_registrar`)
-and the thin-sheet registrar (:mod:`.sheet`); the
-method registry (:mod:`.methods`).
+paper's nonrigid Coherent Point Drift (:mod:`.cpd`, :mod:`.cpd_registrar`;
+docs/registration-cpd.md) and the thin-sheet registrar (:mod:`.sheet`;
+docs/registration-sheet.md); the method registry (:mod:`.methods`).
 """
 from __future__ import annotations
 

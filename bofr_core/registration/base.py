@@ -6,8 +6,9 @@ deforms the (rigidly pre-aligned) SCAN onto the CAD given a dict of named
 parameters; the search only knows the parameters' names, bounds and scales.
 
 Two registrars exist: :class:`bofr_core.registration.cpd_registrar.CPDRegistrar` (the paper's
-nonrigid CPD, parameters ``lam`` and ``beta``) and the thin-sheet registrar in
-:mod:`bofr_core.registration.sheet` (bending free, stretch expensive).
+nonrigid CPD, parameters ``lam`` and ``beta``, docs/registration-cpd.md) and
+:class:`bofr_core.registration.sheet.SheetRegistrar` (bending free, stretch
+expensive, docs/registration-sheet.md).
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ from typing import Any, Callable, Optional, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import InputError
 from ..mesh import Mesh
 from ..progress import CancelToken, ProgressCallback
 from ..proximity import SurfaceQuery
@@ -47,12 +49,13 @@ class Parameter:
     doc: str = ""
 
     def __post_init__(self) -> None:
+        # InputError is also a ValueError: callers catching ValueError still do.
         if not (self.lower < self.upper):
-            raise ValueError(f"parameter {self.name}: lower {self.lower} must be < upper {self.upper}")
+            raise InputError(f"parameter {self.name}: lower {self.lower} must be < upper {self.upper}")
         if self.log and self.lower <= 0:
-            raise ValueError(f"parameter {self.name}: a log-scale parameter needs lower > 0")
+            raise InputError(f"parameter {self.name}: a log-scale parameter needs lower > 0")
         if not (self.lower <= self.initial <= self.upper):
-            raise ValueError(f"parameter {self.name}: initial {self.initial} outside [{self.lower}, {self.upper}]")
+            raise InputError(f"parameter {self.name}: initial {self.initial} outside [{self.lower}, {self.upper}]")
 
     def with_bounds(self, lower: float, upper: float) -> "Parameter":
         """A copy with new bounds; the initial point is clipped into them."""
@@ -93,13 +96,10 @@ class Registrar(Protocol):
     ``prepare`` is called once per inspection with the pre-aligned scan and the
     CAD (the registrar may cache factorisations, neighbourhoods ...), then
     ``register`` once per black-box evaluation. ``register`` must be
-    deterministic for given parameters and must check ``cancel`` at least once
-    per iteration.
-
-    Two optional keywords of ``register`` are used when present: ``initial``
-    (registered vertices (n, 3) of an earlier evaluation to warm-start from)
-    and ``threads`` (how many threads it may use now; a speed hint only, the
-    result must not depend on it).
+    deterministic for given parameters, must not depend on which evaluations
+    ran before it in the same process (the search runs them in any order, in
+    several processes), must check ``cancel`` at least once per iteration, and
+    raises :class:`~bofr_core.errors.NotPreparedError` before ``prepare``.
     """
 
     name: str
@@ -113,4 +113,31 @@ class Registrar(Protocol):
         *,
         progress: Optional[ProgressCallback] = None,
         cancel: Optional[CancelToken] = None,
-    ) -> RegistrationOutput: ...
+        initial: Optional[np.ndarray] = None,
+        threads: int = 1,
+    ) -> RegistrationOutput:
+        """One registration with ``params`` (``{parameter name: value}``).
+
+        Parameters
+        ----------
+        params : dict
+            A value for every entry of :attr:`parameters`.
+        progress : callable, optional
+            Receives :class:`~bofr_core.progress.Progress` events.
+        cancel : CancelToken, optional
+            Checked at least once per iteration (raises Cancelled).
+        initial : ndarray, shape (n, 3), optional
+            Optional keyword: registered vertices of an earlier evaluation to
+            warm-start from.
+        threads : int
+            Optional keyword: how many threads it may use now; a speed hint
+            only, the result must not depend on it.
+
+        ``initial`` and ``threads`` are optional for an implementation: one
+        that cannot use a keyword leaves it out of its own signature, and the
+        search passes each keyword only to registrars whose ``register``
+        declares it (``inspect.signature``). :class:`~.sheet.SheetRegistrar`
+        declares ``initial``; :class:`~.cpd_registrar.CPDRegistrar` declares
+        ``threads``.
+        """
+        ...

@@ -3,23 +3,10 @@
 
 The paper's registrar (BOFR-1 and BOFR-2): nonrigid Coherent Point Drift with
 the pre-aligned SCAN vertices as GMM centroids and the CAD vertices as data,
-behind the :class:`~bofr_core.registration.Registrar` interface.
-
-Parameters searched
--------------------
-``lam`` (lambda), log scale in [0.1, 1000], initial 2
-    Strength of the motion-coherence regulariser (CPD's trade-off between the
-    likelihood fit and smoothness). Large = stiff.
-``beta``, log scale in [0.3, 5], initial 2
-    Width of the Gaussian smoothness kernel, in units of the CAD's RMS radius
-    (see :mod:`bofr_core.registration.cpd` for the normalisation). Large = only broad,
-    global deformations. Below about 0.3 the kernel's rank (and the cost of
-    every iteration) grows quickly while such local deformations are exactly
-    what must not happen to a part with defects.
-
-The kernel factorisation depends only on the scan and ``beta``: it is cached
-per ``beta``, so evaluations that share a ``beta`` with an earlier one in the
-same process reuse it.
+behind the :class:`~bofr_core.registration.Registrar` interface. Searched:
+``lam`` (smoothness strength, large = stiff) and ``beta`` (kernel width in CAD
+RMS radii, large = only broad deformations); the kernel factorisation is
+cached per ``beta``. Details: docs/registration-cpd.md.
 """
 from __future__ import annotations
 
@@ -27,11 +14,12 @@ from typing import Optional
 
 import numpy as np
 
-from .cpd import KernelFactorization, Normalization, nonrigid_cpd
+from ..errors import NotPreparedError
 from ..mesh import Mesh
 from ..progress import CancelToken, ProgressCallback
 from ..proximity import SurfaceQuery
 from .base import Parameter, RegistrationOutput
+from .cpd import KernelFactorization, Normalization, nonrigid_cpd
 
 CPD_PARAMETERS = (
     Parameter("lam", 0.1, 1000.0, 2.0, True, "CPD smoothness strength lambda: larger is stiffer"),
@@ -74,6 +62,8 @@ class CPDRegistrar:
 
     def kernel(self, beta: float, cancel: Optional[CancelToken] = None) -> KernelFactorization:
         """The cached kernel factorisation for ``beta``."""
+        if self._scan is None:
+            raise NotPreparedError("CPD registrar: call prepare(scan, cad, cad_query) before kernel()")
         k = self._kernels.get(float(beta))
         if k is None:
             k = KernelFactorization.compute(self._moving_normalised, float(beta), cancel=cancel)
@@ -91,9 +81,16 @@ class CPDRegistrar:
         """One nonrigid CPD with ``params = {"lam": ..., "beta": ...}``.
 
         ``threads`` share the dense E-steps; the result does not depend on it.
+        There is no ``initial`` keyword on purpose: CPD always starts from the
+        scan, and the search warm-starts only registrars that declare it.
+
+        Raises
+        ------
+        NotPreparedError
+            :meth:`prepare` not called.
         """
         if self._scan is None:
-            raise RuntimeError("CPDRegistrar.register called before prepare")
+            raise NotPreparedError("CPD registrar: call prepare(scan, cad, cad_query) before register()")
         lam, beta = float(params["lam"]), float(params["beta"])
         res = nonrigid_cpd(
             self._scan.vertices, self._cad_vertices, lam=lam, beta=beta, w=self.w, max_iter=self.max_iter,

@@ -1,13 +1,15 @@
-"""Tests of bofr_core.cpd: nonrigid / rigid CPD, kernel factorisation, pycpd agreement."""
+"""Tests of bofr_core.registration.cpd: nonrigid CPD, E-step, kernel factorisation, pycpd agreement."""
 from __future__ import annotations
 
 import math
+import pickle
 
 import numpy as np
 import pytest
 from pycpd import DeformableRegistration
-from scipy.spatial.transform import Rotation
 
+from bofr_core.registration import _cpd_estep as estep_mod
+from bofr_core.registration import _cpd_kernel as kernel_mod
 from bofr_core.registration import cpd as cpd_mod
 from bofr_core.registration.cpd import (
     SIGMA2_FLOOR,
@@ -15,9 +17,9 @@ from bofr_core.registration.cpd import (
     Normalization,
     kernel_for,
     nonrigid_cpd,
-    rigid_cpd,
 )
-from bofr_core.errors import Cancelled, ConvergenceError, InputError
+from bofr_core.registration.cpd_registrar import CPDRegistrar
+from bofr_core.errors import Cancelled, ConvergenceError, InputError, NotPreparedError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken, Progress
 
@@ -58,9 +60,6 @@ def test_flattens_bent_plate() -> None:
     # ... without collapsing or stretching the plate in its plane.
     assert np.allclose(res.vertices[:, :2].min(axis=0), [-150.0, -100.0], atol=2.0)
     assert np.allclose(res.vertices[:, :2].max(axis=0), [150.0, 100.0], atol=2.0)
-    # A rigid registration cannot do this: the test is about the nonrigid part.
-    _, rig = rigid_cpd(Y, X)
-    assert np.abs(rig.vertices[:, 2]).max() > 0.3 * sag
 
 
 def test_matches_pycpd_exact() -> None:
@@ -91,9 +90,6 @@ def test_deterministic_bit_identical() -> None:
     assert a.objective == b.objective and a.sigma2 == b.sigma2
     z = plate(7, 5)
     assert np.array_equal(a.field(z), b.field(z))
-    ma, ra = rigid_cpd(Y, X)
-    mb, rb = rigid_cpd(Y, X)
-    assert np.array_equal(ma, mb) and np.array_equal(ra.vertices, rb.vertices)
 
 
 def test_cancel_within_one_iteration() -> None:
@@ -110,18 +106,6 @@ def test_cancel_within_one_iteration() -> None:
         nonrigid_cpd(Y, X, max_iter=50, tol=0.0, progress=cb, cancel=token)
     assert calls[:3] == [1, 2, 3]
     assert len(calls) - 3 <= 1        # at most one more callback after cancelling
-
-    token2 = CancelToken()
-    calls2: list[int] = []
-
-    def cb2(ev: Progress) -> None:
-        calls2.append(int(ev.done))
-        if ev.done == 3:
-            token2.cancel()
-
-    with pytest.raises(Cancelled):
-        rigid_cpd(Y, X, max_iter=50, tol=0.0, progress=cb2, cancel=token2)
-    assert len(calls2) - 3 <= 1
 
 
 def test_progress_events() -> None:
@@ -166,34 +150,9 @@ def test_field_reproduces_vertices_and_carries_to_full_resolution() -> None:
     assert np.abs(moved[:, 2]).max() < 0.05 * sag
     # and the registration of the full scan's decimated vertices is consistent
     assert np.abs(moved[ij] - res.vertices).max() < 1e-8
-    # rigid field
-    mat, rig = rigid_cpd(dec, X)
-    assert np.abs(rig.field.apply(dec) - rig.vertices).max() < 1e-9
-    assert np.allclose(rig.field.apply(dec), dec @ mat[:3, :3].T + mat[:3, 3])
-
-
-def test_rigid_recovers_rotation_and_translation() -> None:
-    B = plate(25, 18)
-    B[:, 2] = 10.0 * np.exp(-((B[:, 0] - 30.0) ** 2 + (B[:, 1] + 20.0) ** 2) / (2 * 30.0 ** 2))  # a bump
-    rng = np.random.default_rng(3)
-    R = Rotation.from_rotvec(np.deg2rad(8.0) * np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0)).as_matrix()
-    t = np.array([5.0, -3.0, 4.0])
-    # Same vertices with 0.05 mm noise. (Point-to-point CPD between *different*
-    # samplings of a surface is biased by the CAD's vertex lattice -- pycpd finds
-    # the same ~2 deg local minimum for a checkerboard subset -- so that is not a
-    # test of the rigid solver.)
-    moving = B @ R.T + t + rng.normal(0.0, 0.05, B.shape)
-    mat, res = rigid_cpd(moving, B)
-    # mat maps moving onto fixed: it must be the inverse of (R, t)
-    rot_err = np.rad2deg(Rotation.from_matrix(mat[:3, :3] @ R).magnitude())
-    assert rot_err < 0.02                                    # measured 0.003 deg
-    assert np.abs(mat[:3, :3] @ t + mat[:3, 3]).max() < 0.02  # mm, measured 0.003
-    assert np.allclose(mat[3], [0, 0, 0, 1])
-    assert np.linalg.det(mat[:3, :3]) == pytest.approx(1.0)
-    assert np.abs(res.vertices - B).max() < 0.3
-    # optional scale
-    mat_s, _ = rigid_cpd(B * 1.05, B, scale=True)
-    assert np.linalg.det(mat_s[:3, :3]) ** (1 / 3) == pytest.approx(1 / 1.05, rel=1e-4)
+    # the field crosses process boundaries (the search pickles it back from its workers)
+    again = pickle.loads(pickle.dumps(res.field))
+    assert np.array_equal(again(full), res.field(full))
 
 
 def test_sigma2_floor_stops() -> None:
@@ -226,10 +185,6 @@ def test_bad_settings_raise_input_error() -> None:
         nonrigid_cpd(Y[:, :2], X)
     with pytest.raises(InputError, match="coincide"):
         nonrigid_cpd(Y, np.ones((10, 3)))
-    with pytest.raises(InputError, match="w"):
-        rigid_cpd(Y, X, w=1.5)
-    with pytest.raises(InputError, match="NaN"):
-        rigid_cpd(bad, X)
 
 
 def test_accepts_meshes() -> None:
@@ -320,18 +275,18 @@ def _estep_reference(T: np.ndarray, X: np.ndarray, sigma2: float, c: float):
 def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.MonkeyPatch, sigma2: float) -> None:
     """Small chunks (many compact ones), 1 or 2 threads, truncated or not, down to
     sigma2 where most exponents fall below exp()'s underflow range."""
-    monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)   # 24 columns per chunk
-    monkeypatch.setattr(cpd_mod, "_ROW_BLOCK", 16)             # 19 row blocks
+    monkeypatch.setattr(estep_mod, "_CHUNK_ENTRIES", 300 * 24)   # 24 columns per chunk
+    monkeypatch.setattr(estep_mod, "_ROW_BLOCK", 16)             # 19 row blocks
     Y, X = small_case()
     norm = Normalization.from_fixed(X)
     T, Xn = norm.forward(Y), norm.forward(X)
-    c = cpd_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
+    c = estep_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
     ref = _estep_reference(T, Xn, sigma2, c)
     results = []
     for truncation in (None, 1e-6):
         for threads in (1, 2):
-            with cpd_mod._chunk_pool(threads) as pool:
-                es = cpd_mod._EStep(Xn, len(T), truncation, pool)
+            with estep_mod._chunk_pool(threads) as pool:
+                es = estep_mod._EStep(Xn, len(T), truncation, pool)
                 assert es.nb == 24 and len(es.starts) == 9
                 r = es._radius(sigma2, c)
                 Tp = es._sorted_rows(T)
@@ -353,19 +308,19 @@ def test_sparse_pair_list_is_reused_only_while_it_covers_every_pair() -> None:
     norm = Normalization.from_fixed(X)
     T, Xn = norm.forward(Y), norm.forward(X)
     sigma2 = 2e-3
-    c = cpd_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
-    es = cpd_mod._EStep(Xn, len(T), 1e-6)
+    c = estep_mod._outlier_c(sigma2, 0.1, len(T), len(Xn))
+    es = estep_mod._EStep(Xn, len(T), 1e-6)
     r = es._radius(sigma2, c)
     es._sparse(T, sigma2, c, r)
     kept = es._pairs
     assert 5 * len(T) < len(kept[2]) < 0.5 * len(T) * len(Xn)    # a real neighbourhood, not all pairs
-    pad = (cpd_mod._PAIR_PADDING - 1.0) * r
+    pad = (estep_mod._PAIR_PADDING - 1.0) * r
     rng = np.random.default_rng(5)
     for step, reused in ((0.3 * pad, True), (1.5 * pad, False)):
         T2 = T + step * rng.choice([-1.0, 1.0], size=T.shape) / math.sqrt(3.0)   # every point moves `step`
         got = es._sparse(T2, sigma2, c, r)
         assert (es._pairs is kept) == reused
-        want = cpd_mod._EStep(Xn, len(T), 1e-6)._sparse(T2, sigma2, c, r)       # a fresh list
+        want = estep_mod._EStep(Xn, len(T), 1e-6)._sparse(T2, sigma2, c, r)       # a fresh list
         ref = _estep_reference(T2, Xn, sigma2, c)
         for g, w_, e in zip(got[:3], want[:3], ref[:3]):
             np.testing.assert_allclose(g, w_, rtol=1e-12, atol=1e-14)
@@ -376,7 +331,7 @@ def test_sparse_pair_list_is_reused_only_while_it_covers_every_pair() -> None:
 def test_compact_order_is_a_permutation_of_compact_runs() -> None:
     rng = np.random.default_rng(3)
     X = plate(40, 30)[rng.permutation(1200)]
-    order = cpd_mod._compact_order(X, 50)
+    order = estep_mod._compact_order(X, 50)
     assert np.array_equal(np.sort(order), np.arange(len(X)))
 
     def mean_box_area(P: np.ndarray) -> float:
@@ -385,12 +340,12 @@ def test_compact_order_is_a_permutation_of_compact_runs() -> None:
 
     # 24 runs of 50 tile the 300 x 200 plate: each about 1/24 of it
     assert mean_box_area(X[order]) < 2.0 * 300 * 200 / 24 < 0.2 * mean_box_area(X)
-    assert np.array_equal(order, cpd_mod._compact_order(X, 50))
+    assert np.array_equal(order, estep_mod._compact_order(X, 50))
 
 
 def test_threads_give_bit_identical_registrations(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(cpd_mod, "_CHUNK_ENTRIES", 300 * 24)
-    monkeypatch.setattr(cpd_mod, "_ROW_BLOCK", 16)
+    monkeypatch.setattr(estep_mod, "_CHUNK_ENTRIES", 300 * 24)
+    monkeypatch.setattr(estep_mod, "_ROW_BLOCK", 16)
     Y, X = small_case()
     one = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=1)
     two = nonrigid_cpd(Y, X, max_iter=60, tol=0.0, threads=2)
@@ -399,7 +354,7 @@ def test_threads_give_bit_identical_registrations(monkeypatch: pytest.MonkeyPatc
     # a narrow kernel: rank past the M-step's split into two row halves
     one = nonrigid_cpd(Y, X, beta=0.3, max_iter=30, tol=0.0, threads=1)
     two = nonrigid_cpd(Y, X, beta=0.3, max_iter=30, tol=0.0, threads=2)
-    assert one.kernel_rank >= cpd_mod._SPLIT_RANK
+    assert one.kernel_rank >= kernel_mod._SPLIT_RANK
     assert np.array_equal(one.vertices, two.vertices) and one.objective == two.objective
     with pytest.raises(InputError, match="threads"):
         nonrigid_cpd(Y, X, threads=0)
@@ -438,3 +393,11 @@ def test_normalization() -> None:
     assert np.allclose(n.inverse(n.forward(Y)), Y, atol=1e-12)
     res = nonrigid_cpd(Y, X, max_iter=3, tol=0.0)
     assert res.normalization is not None and np.array_equal(res.normalization.c, n.c)
+
+
+def test_registrar_not_prepared_raises() -> None:
+    reg = CPDRegistrar()
+    with pytest.raises(NotPreparedError, match="prepare"):
+        reg.register({"lam": 2.0, "beta": 2.0})
+    with pytest.raises(RuntimeError):      # NotPreparedError is also a RuntimeError
+        reg.kernel(2.0)

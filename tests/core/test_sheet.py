@@ -12,16 +12,19 @@ best rigid fit to the truth (as a pre-alignment would).
 """
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 import triangle
 
-from bofr_core.errors import Cancelled, InputError
+from bofr_core.errors import Cancelled, InputError, NotPreparedError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken
 from bofr_core.proximity import SurfaceQuery
 from bofr_core.registration.base import Parameter, Registrar
-from bofr_core.registration.sheet import BOUNDARY, STIFFNESS, SheetRegistrar, _dihedral, _local_quadratic_smoother, _polar_2
+from bofr_core.registration._sheet_terms import _dihedral, _local_quadratic_smoother, _polar_2
+from bofr_core.registration.sheet import BOUNDARY, STIFFNESS, SheetRegistrar
 
 W, H = 240.0, 160.0
 HOLE_C, HOLE_R = np.array([80.0, 90.0]), 10.0
@@ -124,6 +127,11 @@ def test_protocol_and_parameters() -> None:
     assert [p.name for p in reg.parameters] == ["stiffness", "boundary"]
     for p in reg.parameters:
         assert isinstance(p, Parameter) and p.log and p.lower < p.initial < p.upper
+    # A bad parameter definition is an input error (also a ValueError).
+    for bad in (dict(lower=2.0, upper=1.0, initial=1.5), dict(lower=0.0, upper=1.0, initial=0.5),
+                dict(lower=1.0, upper=2.0, initial=3.0)):
+        with pytest.raises(InputError, match="parameter x"):
+            Parameter("x", log=True, **bad)
 
 
 def test_polar_and_dihedral_helpers() -> None:
@@ -269,8 +277,27 @@ def test_bad_initial_and_unprepared(registrar: SheetRegistrar, panel: Panel) -> 
     bad[0, 0] = np.nan
     with pytest.raises(InputError):
         registrar.register(DEFAULT, initial=bad)
-    with pytest.raises(InputError):
+    with pytest.raises(NotPreparedError, match="prepare"):
         SheetRegistrar().register(DEFAULT)
+    with pytest.raises(RuntimeError):      # NotPreparedError is also a RuntimeError
+        SheetRegistrar().bending_length_mm
+
+
+def test_result_does_not_depend_on_earlier_registrations(panel: Panel, registrar: SheetRegistrar, cold) -> None:
+    """Register A, then B (cold and warm) on one registrar == B on a fresh one, bit for bit."""
+    b_params = {"stiffness": 3 * STIFFNESS.initial, "boundary": 0.3}
+    a = registrar.register(DEFAULT)                       # A (again: the module's registrar has run others)
+    b_after = registrar.register(b_params)
+    warm_after = registrar.register(b_params, initial=a.vertices)
+    fresh = SheetRegistrar()
+    fresh.prepare(panel.scan, panel.cad, panel.cq)
+    b_fresh = fresh.register(b_params)
+    assert not np.array_equal(b_fresh.vertices, a.vertices)   # B really is another registration
+    assert np.array_equal(b_after.vertices, b_fresh.vertices)
+    assert b_after.iterations == b_fresh.iterations and b_after.info["energy"] == b_fresh.info["energy"]
+    fresh = SheetRegistrar()
+    fresh.prepare(panel.scan, panel.cad, panel.cq)
+    assert np.array_equal(warm_after.vertices, fresh.register(b_params, initial=cold.vertices).vertices)
 
 
 def test_field_carries_the_registration(panel: Panel, cold) -> None:
@@ -287,3 +314,7 @@ def test_field_carries_the_registration(panel: Panel, cold) -> None:
     moved = off + cold.field(off)
     n_reg = panel.scan.face_normals(cold.vertices)
     np.testing.assert_allclose(moved - cold.vertices[f].mean(axis=1), 0.05 * n_reg, atol=2e-4)
+    # It crosses process boundaries (the search pickles it back from its workers), query rebuilt there.
+    again = pickle.loads(pickle.dumps(cold.field))
+    assert again.rest.__dict__["_query"] is None
+    assert np.array_equal(again(off), cold.field(off))

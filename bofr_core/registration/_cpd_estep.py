@@ -1,0 +1,336 @@
+"""CPD E-step
+==========
+
+``P1``, ``Pt1``, ``PX`` and the log-likelihood term of a CPD E-step without
+forming ``P``: dense tiles in a compact spatial order (exponents clipped
+before ``exp``), truncated to the tiles within a radius once ``sigma`` is
+small, or a KD-tree pair list kept as a Verlet list. Measurements behind
+every constant: docs/registration-cpd.md ("Speed").
+"""
+from __future__ import annotations
+
+import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
+from functools import partial
+from typing import Iterator, NamedTuple, Optional
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._cpd_common import _D
+
+_CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk: stays in L2 (measured fastest)
+_MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
+_SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fraction
+_TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
+# Exponents are clipped here before exp(): exp(-700) ~ 1e-304 is zero against any
+# denominator (>= c > _TINY_C, or >= 1 when shifted), while numpy's float64 exp
+# leaves its SIMD path for inputs in the underflow range and gets 5-12x slower
+# (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
+_EXP_FLOOR = -700.0
+_PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.2 r, reused while they cover r
+_ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
+
+
+class EStepResult(NamedTuple):
+    """What an E-step returns (probreg's ``EstepResult``)."""
+
+    P1: np.ndarray      # (M,) P 1: total responsibility of each moving point
+    Pt1: np.ndarray     # (N,) P^T 1: share of each fixed point explained by the moving points
+    PX: np.ndarray      # (M, 3) P X
+    logden: float       # sum_n log(den_n), the likelihood term of the objective
+
+
+def _outlier_c(sigma2: float, w: float, M: int, N: int) -> float:
+    """The E-step's outlier constant ``c = (2 pi sigma2)^(D/2) w/(1-w) M/N``."""
+    return (2.0 * math.pi * sigma2) ** (_D / 2.0) * w / (1.0 - w) * M / N
+
+
+@contextmanager
+def _chunk_pool(threads: int) -> Iterator[Optional[ThreadPoolExecutor]]:
+    """A thread pool for the E-step's chunks, or None for one thread."""
+    if threads <= 1:
+        yield None
+        return
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="cpd-estep")
+    try:
+        yield pool
+    finally:
+        pool.shutdown(wait=True)
+
+
+def _compact_order(X: np.ndarray, size: int) -> np.ndarray:
+    """A permutation of ``X`` (N, 3) whose consecutive runs of ``size`` points are compact.
+
+    Balanced recursive bisection along the widest axis, split at a multiple of
+    ``size``, so every run of ``size`` is one cell (a box tree's leaf).
+    Deterministic (stable sorts).
+    """
+    order = np.arange(len(X))
+    stack = [(0, len(X))]
+    while stack:
+        a, b = stack.pop()
+        n = b - a
+        if n <= size:
+            continue
+        idx = order[a:b]
+        P = X[idx]
+        axis = int(np.argmax(P.max(axis=0) - P.min(axis=0)))
+        idx = idx[np.argsort(P[:, axis], kind="stable")]
+        order[a:b] = idx
+        cells = -(-n // size)
+        mid = a + size * ((cells + 1) // 2)
+        stack.append((a, mid))
+        stack.append((mid, b))
+    return order
+
+
+class _EStep:
+    """P1, Pt1, PX and the log-likelihood term without forming P.
+
+    Dense path: tiles of ``rb`` moving x ``nb`` fixed points (both sets in a
+    compact order, :func:`_compact_order`, so every tile's points are close
+    together); the exponent block ``-|x - t|^2 / (2 sigma2)`` of a column chunk
+    is a single GEMM of augmented coordinates
+    ``[t/sigma2, -|t|^2/(2 sigma2), 1] @ [x, 1, -|x|^2/(2 sigma2)]^T``. With a
+    truncation radius ``r``, a chunk only takes the row blocks whose bounding
+    box is within ``r`` of its own (a superset of the pairs within ``r``).
+    Sparse path: KD-tree pairs within the truncation radius, sums by bincount.
+    """
+
+    def __init__(self, X: np.ndarray, M: int, truncation: Optional[float],
+                 pool: Optional[ThreadPoolExecutor] = None) -> None:
+        self.X = X
+        self._pool = pool
+        self._local = threading.local()
+        self.N = len(X)
+        self.M = M
+        self.truncation = truncation
+        self._tree: Optional[cKDTree] = None
+        # Columns per chunk: ~_CHUNK_ENTRIES entries (L2 resident), at least 16,
+        # never more than _MAX_CHUNK_BYTES of float64.
+        nb = max(16, _CHUNK_ENTRIES // max(M, 1))
+        nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * max(M, 1))), max(self.N, 1))
+        self.nb = int(nb)
+        self.col_order = _compact_order(X, self.nb)
+        self.Xs = np.ascontiguousarray(X[self.col_order])
+        self.xxs = (self.Xs * self.Xs).sum(axis=1)
+        self.XR = np.c_[np.ones(self.N), self.Xs]          # [1, x] per sorted fixed point, (N, 4)
+        self.starts = list(range(0, self.N, self.nb))
+        self.col_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.col_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.rb = _ROW_BLOCK
+        self.row_order: Optional[np.ndarray] = None        # set from the first moving points seen
+        self.row_starts = np.arange(0, M, self.rb)
+        self._row_ranges = [np.arange(i, min(M, i + self.rb)) for i in self.row_starts]
+        self._ones = np.ones(M)
+        self._block_sizes = np.diff(np.r_[self.row_starts, M]).astype(float)
+        self._chunk_sizes = np.diff(np.r_[self.starts, self.N]).astype(float)
+        self.sparse_used = 0
+        self._pairs: Optional[tuple] = None   # (T0, r_list, i, j, X[j]): the kept pair list
+        self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
+
+    @property
+    def tree(self) -> cKDTree:
+        if self._tree is None:
+            self._tree = cKDTree(self.X)
+        return self._tree
+
+    def __call__(self, T: np.ndarray, sigma2: float, c: float) -> EStepResult:
+        """The E-step at moving points ``T`` (M, 3): P1 (M,), Pt1 (N,), PX (M, 3), sum_n log(den_n)."""
+        r = self._radius(sigma2, c)
+        if r is not None and self._pairs_cover(T, r):
+            self.sparse_used += 1
+            return self._sparse(T, sigma2, c, r)
+        Tp = self._sorted_rows(T)
+        tiles = self._tiles(Tp, r, 1.0 / sigma2)
+        # Tiles entirely within r are pairs for sure: past the threshold the
+        # (costlier) pair-count estimate cannot choose the sparse path.
+        if r is not None and tiles[2] < _SPARSE_MAX_FRACTION and self._sparse_pays(T, r):
+            self.sparse_used += 1
+            return self._sparse(T, sigma2, c, r)
+        return self._dense(Tp, sigma2, c, tiles)
+
+    # ---------------------------------------------------------------- decisions
+    def _radius(self, sigma2: float, c: float) -> Optional[float]:
+        if self.truncation is None or c <= _TINY_C:
+            return None
+        q = math.log(self.M / (self.truncation * c))
+        return math.sqrt(2.0 * sigma2 * max(q, 4.5))  # never below 3 sigma
+
+    def _pairs_cover(self, T: np.ndarray, r: float) -> bool:
+        """Whether the kept pair list holds every pair now within ``r``.
+
+        It holds all pairs within ``r_list`` of the points ``T0`` it was built
+        for; a pair now within ``r`` was within ``r + max |T - T0|`` then.
+        """
+        if self._pairs is None:
+            return False
+        T0, r_list = self._pairs[0], self._pairs[1]
+        if r * _PAIR_PADDING**2 < r_list:   # r has shrunk: a fresh, shorter list is cheaper
+            return False
+        moved = math.sqrt(float(np.max(np.einsum("ij,ij->i", T - T0, T - T0)))) if len(T) else 0.0
+        return r + moved <= r_list
+
+    def _sparse_pays(self, T: np.ndarray, r: float) -> bool:
+        # Cheap deterministic estimate of the pair count from ~256 moving points.
+        step = max(1, len(T) // 256)
+        sub = T[::step]
+        counts = self.tree.query_ball_point(sub, r, return_length=True)
+        est = float(np.mean(counts)) * len(T)
+        return est < _SPARSE_MAX_FRACTION * len(T) * self.N
+
+    # ---------------------------------------------------------------- dense
+    def _sorted_rows(self, T: np.ndarray) -> np.ndarray:
+        """The moving points in the E-step's compact row order."""
+        if self.row_order is None:
+            # The moving points deform smoothly, so an order that is compact for
+            # the first ones stays compact for the run.
+            self.row_order = _compact_order(T, self.rb)
+        return T[self.row_order]
+
+    def _dense(self, Tp: np.ndarray, sigma2: float, c: float, tiles: tuple) -> EStepResult:
+        """The dense path on row-sorted points ``Tp`` with :meth:`_tiles`' ``tiles``."""
+        M, N = self.M, self.N
+        k = 1.0 / sigma2
+        Ta = np.empty((M, 5))
+        Ta[:, :3] = Tp * k
+        Ta[:, 3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
+        Ta[:, 4] = 1.0
+        Xa = np.empty((N, 5))
+        Xa[:, :3] = self.Xs
+        Xa[:, 3] = 1.0
+        Xa[:, 4] = self.xxs * (-0.5 * k)
+        rows, clip, _ = tiles
+        task = partial(self._dense_chunk, Ta, Xa, c, rows, clip)
+        chunks = range(len(self.starts))
+        parts = [task(i) for i in chunks] if self._pool is None else list(self._pool.map(task, chunks))
+        # Accumulated in chunk order whatever ran them, so any thread count gives
+        # bit-identical sums.
+        Z4 = np.zeros((M, 4))                  # [P1, PX] in row order
+        Pt1s = np.empty(N)
+        logd = np.empty(N)
+        entries = 0
+        for i, (Z, pt1, ld) in zip(chunks, parts):
+            j0 = self.starts[i]
+            if rows[i] is None:
+                Z4 += Z
+            else:
+                Z4[rows[i]] += Z
+            entries += len(Z) * len(pt1)
+            Pt1s[j0:j0 + len(pt1)] = pt1
+            logd[j0:j0 + len(ld)] = ld
+        P1 = np.empty(M)
+        PX = np.empty((M, 3))
+        P1[self.row_order] = Z4[:, 0]
+        PX[self.row_order] = Z4[:, 1:]
+        Pt1 = np.empty(N)
+        Pt1[self.col_order] = Pt1s
+        self.dense_fraction.append(entries / max(1, M * N))
+        return EStepResult(P1, Pt1, PX, float(logd.sum()))
+
+    def _tiles(self, Tp: np.ndarray, r: Optional[float], k: float):
+        """Per column chunk its rows (None: all) and whether exp() needs the clip,
+        and the fraction of the M x N pairs surely within ``r`` (1 when r is None).
+
+        Row-block boxes against chunk boxes: a block takes part if its box is
+        within ``r`` of the chunk's; the clip is needed if the farthest pair of
+        the chunk's rows can have an exponent below the floor.
+        """
+        lo = np.minimum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
+        hi = np.maximum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
+        clo, chi = self.col_lo[None], self.col_hi[None]            # (1, C, 3)
+        blo, bhi = lo[:, None], hi[:, None]                        # (B, 1, 3)
+        far2 = (np.maximum(np.abs(bhi - clo), np.abs(chi - blo)) ** 2).sum(axis=2)    # (B, C)
+        n_chunks = len(self.starts)
+        if r is None:
+            near = None
+            sure = 1.0
+        else:
+            gap = np.maximum(np.maximum(clo - bhi, blo - chi), 0.0)
+            near = (gap * gap).sum(axis=2) <= r * r                # (B, C)
+            inside = far2 <= r * r                                 # every pair of the tile is within r
+            sure = float(self._block_sizes @ inside @ self._chunk_sizes) / max(1, self.M * self.N)
+        rows: list[Optional[np.ndarray]] = []
+        clip = np.empty(n_chunks, dtype=bool)
+        for i in range(n_chunks):
+            if near is None or near[:, i].all():
+                rows.append(None)
+                clip[i] = 0.5 * k * float(far2[:, i].max(initial=0.0)) > -_EXP_FLOOR
+                continue
+            blocks = np.flatnonzero(near[:, i])
+            rows.append(np.concatenate([self._row_ranges[b] for b in blocks]) if len(blocks)
+                        else np.zeros(0, dtype=np.intp))
+            clip[i] = 0.5 * k * float(far2[blocks, i].max(initial=0.0)) > -_EXP_FLOOR
+        return rows, clip, sure
+
+    def _buffer(self, size: int) -> np.ndarray:
+        # One scratch block per thread: reused, so no page faults per chunk.
+        buf = getattr(self._local, "buf", None)
+        if buf is None or buf.size < size:
+            buf = self._local.buf = np.empty(max(size, self.M * self.nb))
+        return buf[:size]
+
+    def _dense_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, rows: list, clip: np.ndarray, i: int):
+        """Column chunk ``i``: ``(Z = A @ [rr, X rr] over its rows (n, 4), Pt1 part, log den part)``."""
+        j0 = self.starts[i]
+        j1 = min(self.N, j0 + self.nb)
+        w = j1 - j0
+        sel = rows[i]
+        Tr = Ta if sel is None else Ta[sel]
+        A = self._buffer(len(Tr) * w).reshape(len(Tr), w)
+        np.dot(Tr, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
+        if c <= _TINY_C:
+            # w ~ 0 (c ~ 0): nothing may underflow, so shift by the per-point
+            # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
+            cm = A.max(axis=0) if len(Tr) else np.zeros(w)
+            A -= cm
+            if clip[i]:
+                np.maximum(A, _EXP_FLOOR, out=A)
+            np.exp(A, out=A)
+            se = self._ones[:len(Tr)] @ A
+            logd = np.log(se) + cm
+            if c > 0.0:
+                logd = np.logaddexp(logd, math.log(c))
+            rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
+        else:
+            if clip[i]:
+                np.maximum(A, _EXP_FLOOR, out=A)   # exp() leaves its fast path below ~-708
+            np.exp(A, out=A)
+            se = self._ones[:len(Tr)] @ A
+            den = se + c                 # >= c > 0
+            rr = 1.0 / den
+            logd = np.log(den)
+        return A @ (self.XR[j0:j1] * rr[:, None]), se * rr, logd
+
+    # ---------------------------------------------------------------- sparse
+    def _sparse(self, T: np.ndarray, sigma2: float, c: float, r: float) -> EStepResult:
+        M, N = self.M, self.N
+        if not self._pairs_cover(T, r):
+            # A Verlet list: pairs within a padded radius, kept while the points
+            # move less than the padding, so the tail of the run (sigma2 and T
+            # nearly still) needs no new KD-tree. Pairs beyond r are masked out
+            # below, so the list changes nothing but the cost.
+            r_list = _PAIR_PADDING * r
+            pairs = cKDTree(T).sparse_distance_matrix(self.tree, r_list, output_type="ndarray")
+            i = pairs["i"].astype(np.intp)
+            j = pairs["j"].astype(np.intp)
+            self._pairs = (T.copy(), r_list, i, j, np.ascontiguousarray(self.X[j]))
+        _, _, i, j, Xj = self._pairs
+        d = T[i] - Xj
+        d2 = np.einsum("ij,ij->i", d, d)
+        e = np.exp(d2 * (-0.5 / sigma2))
+        e[d2 > r * r] = 0.0     # exact zeros: the sums equal those over the pairs within r
+        se = np.bincount(j, weights=e, minlength=N)
+        den = se + c
+        rr = 1.0 / den
+        p = e * rr[j]
+        P1 = np.bincount(i, weights=p, minlength=M)
+        PX = np.empty((M, 3))
+        for dim in range(3):
+            PX[:, dim] = np.bincount(i, weights=p * Xj[:, dim], minlength=M)
+        Pt1 = se * rr
+        return EStepResult(P1, Pt1, PX, float(np.log(den).sum()))
+

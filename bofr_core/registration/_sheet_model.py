@@ -1,0 +1,363 @@
+"""Thin-sheet model
+================
+
+:class:`SheetModel`: what :meth:`SheetRegistrar.prepare
+<bofr_core.registration.sheet.SheetRegistrar.prepare>` computes once per
+scan/CAD pair (rest frames, boundary weights, the CAD contour, bending flaps,
+the smoother, the fixed sparse pattern of the Gauss-Newton matrix), and the
+energy, gradient and damped Gauss-Newton matrix on it. Everything that
+changes during a registration is passed in (:class:`._sheet_terms._State`,
+:class:`._sheet_terms._Fixed`). See docs/registration-sheet.md.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any, Optional
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as sla
+from scipy.spatial import cKDTree
+
+from ..errors import ConvergenceError, InputError
+from ..geometry import closest_on_segments
+from ..mesh import Mesh
+from ..proximity import SurfaceQuery
+from ._sheet_terms import (
+    _cauchy_energy,
+    _cauchy_weight,
+    _Data,
+    _dihedral,
+    _FaceTracker,
+    _Fixed,
+    _local_quadratic_smoother,
+    _polar_2,
+    _State,
+    _Terms,
+)
+
+_SQRT2 = math.sqrt(2.0)
+
+
+def _check_meshes(scan: Mesh, cad: Mesh) -> None:
+    """InputError unless both meshes have triangles and finite vertices."""
+    for m, role in ((scan, "scan"), (cad, "CAD")):
+        if m.n_vertices < 3 or m.n_faces < 1:
+            raise InputError(f"sheet registrar: the {role} mesh has no triangles")
+        if not np.all(np.isfinite(m.vertices)):
+            raise InputError(f"sheet registrar: the {role} mesh has non-finite vertex coordinates")
+
+
+def _vertex_order(mesh: Mesh, flaps: np.ndarray) -> np.ndarray:
+    """Fill-reducing vertex order (minimum degree on the vertex graph, flap diagonals included)."""
+    n = mesh.n_vertices
+    k, l_ = flaps[:, 2], flaps[:, 3]
+    kl = sp.coo_matrix((np.ones(2 * len(flaps)), (np.r_[k, l_], np.r_[l_, k])), shape=(n, n))
+    A = (mesh.adjacency + kl + sp.identity(n, format="csr")).tocsc()
+    A.data[:] = 1.0
+    A = A + sp.identity(n, format="csc") * 8.0  # diagonally dominant: no pivoting needed
+    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    return np.asarray(lu.perm_c, dtype=np.int64).argsort()
+
+
+class SheetModel:
+    """The parameter-independent part of a thin-sheet registration.
+
+    Built by named steps, in this order: :meth:`_membrane_frames`,
+    :meth:`_vertex_areas`, :meth:`_scan_boundary`, :meth:`_cad_contour`,
+    :meth:`_bending_flaps`, :meth:`_smoothing`, :meth:`_gauss_newton_pattern`.
+    Read-only afterwards.
+
+    Parameters
+    ----------
+    scan, cad, cad_query : Mesh, Mesh, SurfaceQuery
+        The rest shape, the CAD and its exact closest-point queries (see
+        :meth:`SheetRegistrar.prepare <bofr_core.registration.sheet.SheetRegistrar.prepare>`).
+    bending_length, smooth_radius : float or None
+        mm; None: ``bending_spacings`` / ``smooth_spacings`` (at least 3)
+        times the scan's median edge length.
+    isotropic_damping : float
+        Weight of the per-area part of the damping (see :meth:`factor`).
+
+    Raises
+    ------
+    InputError
+        Empty or non-finite meshes, or a CAD without a boundary.
+    """
+
+    def __init__(self, scan: Mesh, cad: Mesh, cad_query: SurfaceQuery, *, bending_length: Optional[float],
+                 bending_spacings: float, smooth_radius: Optional[float], smooth_spacings: float,
+                 isotropic_damping: float) -> None:
+        _check_meshes(scan, cad)
+        self.scan = scan
+        self.cad = cad
+        self.cad_query = cad_query
+        self.cad_normals = cad.face_normals()
+        self.iso_damping = float(isotropic_damping)
+        area2 = self._membrane_frames()
+        self._vertex_areas()
+        self._scan_boundary()
+        self._cad_contour()
+        self._bending_flaps(area2, bending_length, bending_spacings)
+        self._smoothing(smooth_radius, smooth_spacings)
+        self._gauss_newton_pattern()
+        self.tracker = _FaceTracker(cad, cad_query, self.cad_normals)
+
+    # ------------------------------------------------------------------ build steps
+    def _membrane_frames(self) -> np.ndarray:
+        """Rest frame of every scan triangle and its hat-function gradients; returns twice the areas (m,)."""
+        p, f = self.scan.vertices, self.scan.faces
+        e1 = p[f[:, 1]] - p[f[:, 0]]
+        e2 = p[f[:, 2]] - p[f[:, 0]]
+        nrm = np.cross(e1, e2)
+        area2 = np.linalg.norm(nrm, axis=1)
+        l1 = np.linalg.norm(e1, axis=1)
+        ok = (area2 > 1e-12 * np.maximum(l1, 1e-300) ** 2) & (l1 > 0)
+        safe_l1 = np.where(ok, l1, 1.0)
+        safe_a2 = np.where(ok, area2, 1.0)
+        E1 = e1 / safe_l1[:, None]
+        N = nrm / safe_a2[:, None]
+        E2 = np.cross(N, E1)
+        # Rest edge matrix in the 2-D frame: columns (|e1|, 0) and (e2.E1, e2.E2).
+        a11, a21 = l1, np.zeros_like(l1)
+        a12 = np.einsum("ij,ij->i", e2, E1)
+        a22 = np.einsum("ij,ij->i", e2, E2)
+        det = np.where(ok, a11 * a22 - a12 * a21, 1.0)
+        inv = np.empty((len(f), 2, 2))
+        inv[:, 0, 0] = a22 / det
+        inv[:, 0, 1] = -a12 / det
+        inv[:, 1, 0] = -a21 / det
+        inv[:, 1, 1] = a11 / det
+        D = np.array([[-1.0, -1.0], [1.0, 0.0], [0.0, 1.0]])
+        G = np.einsum("ak,mkj->maj", D, inv)  # (m, 3 corners, 2): F = sum_a x_a G_a^T
+        G[~ok] = 0.0
+        self.G = G
+        self.tri_area = np.where(ok, 0.5 * area2, 0.0)
+        self.rest_frame = np.stack([E1, E2, N], axis=2)  # (m, 3, 3) columns E1, E2, N
+        self.rest_frame[~ok] = np.eye(3)
+        self.tri_ok = ok
+        return area2
+
+    def _vertex_areas(self) -> None:
+        """Rest area of every scan vertex (the weight of its surface residual)."""
+        self.vertex_area = self.scan.vertex_areas()
+        if not np.all(self.vertex_area > 0):
+            # Unreferenced vertices: give them the mean area so they still follow the data.
+            va = self.vertex_area
+            va[va <= 0] = float(np.mean(va[va > 0])) if np.any(va > 0) else 1.0
+
+    def _scan_boundary(self) -> None:
+        """Boundary vertices of the scan (contour and holes) with each one's share of its length."""
+        p = self.scan.vertices
+        be = self.scan.boundary_edges
+        self.bnd = np.unique(be.ravel()) if len(be) else np.zeros(0, dtype=np.int64)
+        blen = np.linalg.norm(p[be[:, 1]] - p[be[:, 0]], axis=1) if len(be) else np.zeros(0)
+        lw = np.zeros(self.scan.n_vertices)
+        if len(be):
+            np.add.at(lw, be[:, 0], 0.5 * blen)
+            np.add.at(lw, be[:, 1], 0.5 * blen)
+        self.bnd_len = lw[self.bnd]
+
+    def _cad_contour(self) -> None:
+        """CAD boundary segments with the in-plane outward normal of each, and a tree of their mid-points."""
+        seg, seg_face, _ = self.cad.boundary_half_edges
+        if self.bnd.size and not len(seg):
+            raise InputError("sheet registrar: the CAD mesh has no boundary (contour) to register the scan's onto")
+        cv = self.cad.vertices
+        self.s0 = cv[seg[:, 0]]
+        self.s1 = cv[seg[:, 1]]
+        d = self.s1 - self.s0
+        dl = np.linalg.norm(d, axis=1)
+        tang = d / np.maximum(dl, 1e-300)[:, None]
+        out = np.cross(tang, self.cad_normals[seg_face])  # faces are on the left of their half-edges
+        self.seg_m = out / np.maximum(np.linalg.norm(out, axis=1), 1e-300)[:, None]
+        self.seg_tree = cKDTree(0.5 * (self.s0 + self.s1)) if len(seg) else None
+        self.seg_half = float(0.5 * dl.max()) if len(seg) else 0.0
+
+    def _bending_flaps(self, area2: np.ndarray, bending_length: Optional[float], bending_spacings: float) -> None:
+        """Every interior edge's flap and discrete-shell weight; the bending stiffness ``L_b^4``."""
+        p, f = self.scan.vertices, self.scan.faces
+        fhe = np.vstack([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        fopp = np.concatenate([f[:, 2], f[:, 0], f[:, 1]])
+        fface = np.tile(np.arange(len(f)), 3)
+        fkey = np.sort(fhe, axis=1)
+        order_e = np.lexsort((fkey[:, 1], fkey[:, 0]))
+        sk = fkey[order_e]
+        same = np.all(sk[1:] == sk[:-1], axis=1)
+        # Exactly two half-edges on the edge (manifold interior edge).
+        first = np.where(same & np.r_[True, ~same[:-1]] & np.r_[~same[1:], True])[0]
+        ha, hb = order_e[first], order_e[first + 1]
+        self.flaps = np.stack([fhe[ha, 0], fhe[ha, 1], fopp[ha], fopp[hb]], axis=1).astype(np.int64)
+        tri_area = 0.5 * area2
+        el = np.linalg.norm(p[self.flaps[:, 1]] - p[self.flaps[:, 0]], axis=1)
+        aa = tri_area[fface[ha]] + tri_area[fface[hb]]
+        self.flap_w = np.where(aa > 0, 3.0 * el * el / np.maximum(aa, 1e-300), 0.0)
+        self.flap_dof = (3 * self.flaps[:, :, None] + np.arange(3)).reshape(-1, 12)
+        self.spacing = float(np.median(self.scan.edge_lengths()))
+        self.bending_length_mm = (bending_spacings * self.spacing if bending_length is None
+                                  else float(bending_length))
+        self.kb = self.bending_length_mm ** 4
+
+    def _smoothing(self, smooth_radius: Optional[float], smooth_spacings: float) -> None:
+        """The smoother of the bending target and the ring means of the residuals (robust weights)."""
+        scan, n = self.scan, self.scan.n_vertices
+        self.smooth_radius_mm = (max(smooth_spacings, 3.0) * self.spacing if smooth_radius is None
+                                 else float(smooth_radius))
+        self.smoother = _local_quadratic_smoother(scan.vertices, scan.vertex_normals(), self.smooth_radius_mm)
+        ring = (scan.adjacency + sp.identity(n, format="csr")).tocsr() @ sp.diags(self.vertex_area)
+        self.ring_mean = (sp.diags(1.0 / np.asarray(ring.sum(axis=1)).ravel()) @ ring).tocsr()
+
+    def _gauss_newton_pattern(self) -> None:
+        """Sparse pattern of the Gauss-Newton matrix (fixed), in a fill-reducing dof order."""
+        f, n = self.scan.faces, self.scan.n_vertices
+        tri_dof = (3 * f[:, :, None] + np.arange(3)).reshape(-1, 9)  # (m, 9)
+        self.tri_dof = tri_dof
+        vtx_dof = (3 * np.arange(n)[:, None] + np.arange(3))  # (n, 3)
+        fd = self.flap_dof
+        rows = np.concatenate([np.repeat(tri_dof, 9, axis=1).ravel(), np.repeat(vtx_dof, 3, axis=1).ravel(),
+                               np.repeat(fd, 12, axis=1).ravel()])
+        cols = np.concatenate([np.tile(tri_dof, (1, 9)).ravel(), np.tile(vtx_dof, (1, 3)).ravel(),
+                               np.tile(fd, (1, 12)).ravel()])
+        order = _vertex_order(self.scan, self.flaps)  # new position -> old vertex
+        pos = np.empty(n, dtype=np.int64)
+        pos[order] = np.arange(n)
+        dof_pos = (3 * pos[:, None] + np.arange(3)).ravel()  # old dof -> new dof
+        pr, pc = dof_pos[rows], dof_pos[cols]
+        nd = 3 * n
+        keys = pr * nd + pc
+        ukeys, pat_inv = np.unique(keys, return_inverse=True)
+        self.pat_inv = pat_inv.ravel()
+        urow = ukeys // nd
+        self.pat_indices = (ukeys % nd).astype(np.int32)
+        self.pat_indptr = np.searchsorted(urow, np.arange(nd + 1)).astype(np.int32)
+        self.dof_pos = dof_pos
+        self.nd = nd
+
+    # ------------------------------------------------------------------ energy
+    def state(self, x: np.ndarray, prev: Optional[_State], fx: Optional[_Fixed]) -> _State:
+        """Membrane and data residuals at ``x`` (n, 3), and the energy terms if ``fx`` is given.
+
+        ``prev`` (the previous configuration, or None) gives each vertex's
+        likely closest CAD triangle (see :class:`_FaceTracker`); None queries
+        every vertex exactly.
+        """
+        f = self.scan.faces
+        F = np.einsum("maj,mak->mjk", x[f], self.G)  # (m, 3, 2)
+        R, S = _polar_2(F)
+        e11 = S[:, 0, 0] - 1.0
+        e22 = S[:, 1, 1] - 1.0
+        e12 = S[:, 0, 1]
+        en = self.tri_area * (e11 * e11 + e22 * e22 + 2.0 * e12 * e12)
+        theta, dtheta = _dihedral(x, self.flaps)
+        cp, face = self.tracker.closest(x, None if prev is None else prev.data.face)
+        nrm = self.cad_normals[face]
+        d = np.einsum("ij,ij->i", x - cp, nrm)
+        if self.bnd.size and self.seg_tree is not None:
+            xb = x[self.bnd]
+            _, bp, si = closest_on_segments(xb, self.s0, self.s1, self.seg_tree, self.seg_half)
+            m = self.seg_m[si]
+            db = np.einsum("ij,ij->i", xb - bp, m)
+        else:
+            bp = np.zeros((0, 3))
+            m = np.zeros((0, 3))
+            db = np.zeros(0)
+        st = _State(x, R, S, en, theta, dtheta, _Data(d, nrm, cp, face, db, m, bp), None)
+        if fx is not None:
+            st.terms = self.terms(st, fx)
+        return st
+
+    def terms(self, st: _State, fx: _Fixed) -> _Terms:
+        """The energy terms at ``st`` with the target, weights and scales of ``fx``."""
+        data = st.data
+        dth = st.theta - fx.theta_target
+        aw = self.vertex_area * fx.w
+        return _Terms(
+            membrane=float(fx.mu * st.en.sum()),
+            bending=float(self.kb * np.dot(self.flap_w, dth * dth)),
+            surface=float(np.dot(aw, data.d * data.d)),
+            boundary=(float(fx.beta * np.dot(self.bnd_len, _cauchy_energy(data.db, fx.sb)))
+                      if data.db.size else 0.0),
+        )
+
+    def smooth_target(self, x: np.ndarray) -> np.ndarray:
+        """Bending target (e,): the rest dihedrals carried by the smooth part of the displacement ``x - rest``."""
+        rest = self.scan.vertices
+        theta, _ = _dihedral(rest + self.smoother @ (x - rest), self.flaps)
+        return theta
+
+    def _strain_rows(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
+        """Linearised membrane strain rows ``(e11, e22, sqrt2 e12)`` (m, 3, 9) and their values (m, 3)."""
+        G = self.G
+        r1 = st.R[:, :, 0]
+        r2 = st.R[:, :, 1]
+        B = np.empty((len(G), 3, 3, 3))
+        B[:, 0] = G[:, :, 0, None] * r1[:, None, :]
+        B[:, 1] = G[:, :, 1, None] * r2[:, None, :]
+        B[:, 2] = (G[:, :, 1, None] * r1[:, None, :] + G[:, :, 0, None] * r2[:, None, :]) / _SQRT2
+        S = st.S
+        r0 = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
+        return B.reshape(-1, 3, 9), r0
+
+    def _boundary_weights(self, data: _Data, fx: _Fixed) -> np.ndarray:
+        """IRLS weights (nb,) of the boundary term: ``beta l_i w(db_i)``."""
+        return fx.beta * self.bnd_len * _cauchy_weight(data.db, fx.sb)
+
+    def gradient(self, st: _State, fx: _Fixed) -> np.ndarray:
+        """Half the energy gradient, shape (n, 3) (the Gauss-Newton right-hand side)."""
+        n = self.scan.n_vertices
+        B, r0 = self._strain_rows(st)
+        gt = np.einsum("m,mri,mr->mi", fx.mu * self.tri_area, B, r0)
+        gb = (self.kb * self.flap_w * (st.theta - fx.theta_target))[:, None] * st.dtheta
+        grad = (np.bincount(self.tri_dof.ravel(), gt.ravel(), 3 * n)
+                + np.bincount(self.flap_dof.ravel(), gb.ravel(), 3 * n)).reshape(n, 3)
+        data = st.data
+        ws = self.vertex_area * fx.w
+        grad += (ws * data.d)[:, None] * data.normal
+        if data.db.size:
+            grad[self.bnd] += (self._boundary_weights(data, fx) * data.db)[:, None] * data.m
+        return grad
+
+    def factor(self, st: _State, fx: _Fixed, damping: float) -> Any:
+        """Factorise the damped Gauss-Newton matrix at ``st`` (permuted dof order).
+
+        The damping is ``damping * (eps M + l^4 K_h)``: ``M`` the vertex areas,
+        ``K_h`` the Gauss-Newton matrix of the unit bending energy and ``l`` the
+        scan's edge length. It damps mesh-scale out-of-plane wiggles of the
+        step (a flat sheet's linear model thinks they are free; the true
+        membrane energy grows with their fourth power), barely touches the
+        smooth, large-scale bending that undoes the sag (its cost falls with
+        the fourth power of the wavelength) and, being rotation invariant,
+        leaves rigid motions and in-plane sliding free.
+        """
+        B, _ = self._strain_rows(st)
+        K = np.einsum("m,mri,mrj->mij", fx.mu * self.tri_area, B, B)
+        data = st.data
+        # Surface: w a (n n^T) per vertex; boundary: beta w l (m m^T).
+        ws = self.vertex_area * fx.w
+        blocks = ws[:, None, None] * np.einsum("ij,ik->ijk", data.normal, data.normal)
+        if data.db.size:
+            wb = self._boundary_weights(data, fx)
+            blocks[self.bnd] += wb[:, None, None] * np.einsum("ij,ik->ijk", data.m, data.m)
+        blocks += (damping * self.iso_damping * self.vertex_area)[:, None, None] * np.eye(3)
+        # Bending, plus the mesh-scale part of the damping (same shape, see the docstring).
+        Kb = np.einsum("e,ei,ej->eij", (self.kb + damping * self.spacing ** 4) * self.flap_w, st.dtheta, st.dtheta)
+        vals = np.concatenate([K.ravel(), blocks.ravel(), Kb.ravel()])
+        data_arr = np.bincount(self.pat_inv, vals, len(self.pat_indices))
+        # The pattern is symmetric, so the CSR arrays read as CSC describe the same matrix.
+        H = sp.csc_matrix((data_arr, self.pat_indices, self.pat_indptr), shape=(self.nd, self.nd))
+        return sla.splu(H, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+
+    def damping_norm(self, st: _State, dx: np.ndarray) -> float:
+        """``dx^T (eps M + l^4 K_h) dx`` (see :meth:`factor`)."""
+        dth = np.einsum("ei,ei->e", st.dtheta, dx[self.flaps].reshape(-1, 12))
+        return float(self.iso_damping * np.dot(self.vertex_area, np.einsum("ij,ij->i", dx, dx))
+                     + self.spacing ** 4 * np.dot(self.flap_w, dth * dth))
+
+    def step(self, lu: Any, grad: np.ndarray) -> np.ndarray:
+        """The Gauss-Newton step (n, 3) of the factorised matrix ``lu`` for the half gradient ``grad``."""
+        rhs = np.empty(self.nd)
+        rhs[self.dof_pos] = -grad.ravel()
+        sol = lu.solve(rhs)
+        if not np.all(np.isfinite(sol)):
+            raise ConvergenceError("sheet registrar: the linear solve produced non-finite values")
+        return sol[self.dof_pos].reshape(-1, 3)
