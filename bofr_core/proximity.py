@@ -1,49 +1,17 @@
 """Proximity
 =========
 
-Exact closest points on a triangle mesh, vectorised.
+Exact closest points on a triangle mesh, vectorised: :class:`SurfaceQuery`
+answers "which point of this surface is nearest to each of these points"
+exactly (point-to-triangle, not point-to-vertex), as the paper's Hausdorff
+distance (Eq. 1-2) and QoS (Eq. 7) require. Bounding spheres in radius
+buckets, octree cells and one exact kernel; a point's answer depends only on
+the point and the mesh, bit for bit. How and why: docs/proximity.md.
 
-:class:`SurfaceQuery` answers "which point of this surface is nearest to each
-of these points" exactly (point-to-triangle, not point-to-vertex), which the
-paper's Hausdorff distance (Eq. 1-2) and QoS (Eq. 7) require.
-
-How it stays exact and fast
----------------------------
-* **Bounding spheres.** Each triangle lies in its smallest enclosing sphere
-  (centre ``s``, radius ``r``: the circumcircle of an acute triangle, the
-  midpoint of the longest edge otherwise), so ``|p - s| - r`` is a lower bound
-  of its distance to ``p``. Only the triangles whose bound beats the best
-  distance found so far are computed exactly (typically 3-5 per point).
-* **Radius buckets.** Triangles are grouped by radius (a factor 2 per bucket,
-  at most six; the last 2 % smallest join the bucket above them) and each
-  bucket has a KD-tree over its centres. Every bound below uses the bucket's own largest radius
-  ``r_hi``, so the many small triangles of a mixed mesh (a quadric-simplified
-  scan) are not penalised by its few large ones.
-* **Seed.** Each point first takes the exact distance ``d`` to the triangle
-  of its nearest centre in the bucket holding most triangles.
-* **Cells.** Points are sorted along a Morton curve; per bucket, points with
-  ``d <= r_hi`` are grouped into octree cells (side chosen by a small cost
-  model, typically about ``r_hi``) and one ball query per cell, of radius
-  ``rho + U + r_hi`` (``rho``: cell radius, ``U``: the cell's largest
-  ``d``), returns *every* triangle of the bucket that can beat the current
-  best of any point of the cell. No escalation, no per-point tree query.
-* **Far points.** Points with ``d > r_hi`` ask the bucket for their ``k``
-  nearest centres; unseen triangles are at least ``d_k - r_hi`` away, and a
-  point whose best distance is not yet below that bound asks for four times
-  as many (at worst all of them).
-* **Exact kernel.** :func:`closest_point_on_triangles` works in a per-triangle
-  orthonormal frame on the longest edge: in-plane coordinates, an inside test,
-  else the nearest of the three edge segments; the distance is
-  ``sqrt(height**2 + in-plane distance**2)``. It is well conditioned for
-  slivers and handles degenerate triangles (segments, points) without special
-  cases. The query uses the very same arithmetic, so the point it returns is
-  bit-identical to calling the function on the winning triangle.
-* **Bounded memory.** Points are processed in blocks, pairs in slices, so the
-  temporaries stay at a few tens of MB whatever the query size.
-
-A point's answer depends only on the point and the mesh (not on the other
-points of the query, nor on previous queries); repeated queries are
-bit-identical.
+Why one module of ~600 lines: it is one algorithm. The frame table, the
+kernel and the query share the same arithmetic (the query's points are
+bit-identical to :func:`closest_point_on_triangles`) and the screening steps
+share the query's private state; split, they would only be read together.
 """
 from __future__ import annotations
 
@@ -54,6 +22,7 @@ from typing import Optional
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .errors import InputError
 from .mesh import Mesh
 
 _BLOCK = 8192  # query points per block
@@ -242,7 +211,8 @@ def _morton(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
     lo = x.min(axis=0)
     span = float(np.max(x.max(axis=0) - lo))
     if not np.isfinite(span):
-        raise ValueError("closest(): the points must be finite")
+        raise InputError("closest-point query: the points must be finite (NaN or infinite coordinates); "
+                         "check the mesh or the transform that produced them")
     span = max(span, 1e-9)
     g = np.minimum((x - lo) * ((2**21 - 1) / span), 2**21 - 1).astype(np.uint64)
     code = np.zeros(len(x), dtype=np.uint64)
@@ -310,11 +280,13 @@ class SurfaceQuery:
         v = np.array(mesh.vertices if vertices is None else vertices, dtype=np.float64)
         f = mesh.faces
         if len(f) == 0:
-            raise ValueError("SurfaceQuery needs a mesh with triangles")
+            raise InputError(f"mesh {mesh.name or '(unnamed)'} has no triangles: a surface query needs some; "
+                             "check the file")
         self.faces = f
         self.a, self.b, self.c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
         if not (np.isfinite(self.a).all() and np.isfinite(self.b).all() and np.isfinite(self.c).all()):
-            raise ValueError("SurfaceQuery needs finite vertices")
+            raise InputError(f"mesh {mesh.name or '(unnamed)'} has non-finite vertex coordinates (NaN or "
+                             "infinite): fix or re-export the file")
         self.k = int(min(k, len(f)))
         self._v = v
         self._face_normals: Optional[np.ndarray] = None  # computed on first use (hausdorff never needs them)
@@ -380,11 +352,6 @@ class SurfaceQuery:
     def centroids(self) -> np.ndarray:
         """Triangle centroids, shape (m, 3)."""
         return (self.a + self.b + self.c) / 3.0
-
-    @property
-    def r_max(self) -> float:
-        """Largest bounding-sphere radius, mm."""
-        return float(self._radius.max())
 
     def _first_k(self, b: _Bucket) -> int:
         """First-pass k of a bucket for far points, calibrated on area-uniform sample points of the mesh.
@@ -586,8 +553,9 @@ class SurfaceQuery:
         Parameters
         ----------
         points : ndarray, shape (q, 3)
-            Finite query points (``ValueError`` otherwise). Processed in
-            blocks of 8192: memory stays bounded whatever ``q``.
+            Finite query points (:class:`~bofr_core.errors.InputError`
+            otherwise). Processed in blocks of 8192: memory stays bounded
+            whatever ``q``.
 
         Returns
         -------

@@ -325,6 +325,10 @@ def test_to_dict_is_json_ready(asym_result):
     np.testing.assert_array_equal(np.array(d["transform"]), res.transform)
     assert d["ambiguous"] is False
     assert d["score"] == res.score and d["runner_up_score"] == res.runner_up_score
+    assert (d["method"], d["spec"], d["datums"], d["residuals"], d["best_fit_transform"]) == (
+        "best-fit", "best-fit", [], {}, None)
+    assert AlignmentResult.from_dict(d).to_dict() == d
+    assert AlignmentResult.identity().to_dict()["method"] == "none"
     assert len(d["hypotheses"]) == len(res.hypotheses)
     for h in d["hypotheses"]:
         for key in ("initial_scan_to_cad", "final_score", "iterations", "transform", "chosen"):

@@ -7,6 +7,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from bofr_core.errors import InputError
 from bofr_core.mesh import Mesh
 from bofr_core.proximity import SurfaceQuery, _frames, _kernel, closest_point_on_triangles
 from meshes import grid
@@ -246,7 +247,7 @@ def test_first_pass_k_changes_speed_only():
     ref = SurfaceQuery(mesh).closest(pts).distance
     for k in (1, 16, 10_000):
         q = SurfaceQuery(mesh)
-        q.k = min(k, mesh.n_faces)  # align.py raises k on a shallow copy
+        q.k = min(k, mesh.n_faces)  # bofr_core.align raises k on a shallow copy
         np.testing.assert_allclose(q.closest(pts).distance, ref, atol=1e-12)
 
 
@@ -264,10 +265,14 @@ def test_empty_query_and_invalid_input():
     q = SurfaceQuery(grid())
     got = q.closest(np.zeros((0, 3)))
     assert got.distance.shape == (0,) and got.points.shape == (0, 3) and got.faces.shape == (0,)
-    with pytest.raises(ValueError):
+    with pytest.raises(InputError, match="points must be finite"):
         q.closest(np.array([[0.0, np.nan, 0.0]]))
-    with pytest.raises(ValueError):
-        SurfaceQuery(Mesh(np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64)))
+    with pytest.raises(InputError, match="mesh empty has no triangles"):
+        SurfaceQuery(Mesh(np.zeros((3, 3)), np.zeros((0, 3), dtype=np.int64), "empty"))
+    bad = grid()
+    bad.vertices[0, 0] = np.inf
+    with pytest.raises(InputError, match="non-finite vertex coordinates"):
+        SurfaceQuery(bad)
 
 
 def test_large_query_memory_stays_bounded():

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from bofr_core import synthetic as S
+from bofr_core.errors import InputError
 from bofr_core.io import read_mesh
 
 _CACHE: dict = {}
@@ -313,8 +314,16 @@ def test_same_seed_is_bit_identical_other_seed_changes_only_the_noise():
 
 
 def test_unknown_case_name_raises():
-    with pytest.raises(ValueError, match="unknown case"):
+    with pytest.raises(InputError, match="unknown case 'Z9'; choose one of A1, A2"):
         S.make_case("Z9")
+
+
+def test_subdivided_needs_a_made_case():
+    c = case("A1")
+    bare = S.Case(c.name, c.cad, c.scan, c.manufactured, c.defects, c.kda, c.defect_vertex_ids, c.pose,
+                  c.noise_sigma_mm, c.info)
+    with pytest.raises(InputError, match="make_case"):
+        S.subdivided(bare)
 
 
 # ---------------------------------------------------------------- files
@@ -327,16 +336,16 @@ def test_write_case_round_trip(tmp_path):
         assert b"units mm" in head
     truth = json.loads(paths["truth"].read_text())
     assert truth["units"] == "mm" and truth["name"] == "B"
-    t = S.load_truth(tmp_path / "B")
-    assert np.array_equal(t["kda"], c.kda)
-    assert np.array_equal(t["pose"], c.pose)
-    assert set(t["defect_vertex_ids"]) == set(c.defect_vertex_ids)
+    assert np.array_equal(truth["kda"], c.kda)
+    assert np.array_equal(truth["pose"], c.pose)
+    assert set(truth["defect_vertex_ids"]) == set(c.defect_vertex_ids)
     for k, v in c.defect_vertex_ids.items():
-        assert np.array_equal(t["defect_vertex_ids"][k], v)
-    assert np.array_equal(t["noise"], c.noise)
-    d0 = next(d for d in t["defects"] if d["kind"] == "hole")
+        assert np.array_equal(truth["defect_vertex_ids"][k], v)
+    with np.load(paths["arrays"]) as z:
+        assert np.array_equal(z["noise"], c.noise)
+    d0 = next(d for d in truth["defects"] if d["kind"] == "hole")
     assert {"centre", "radius", "normal", "direction"} <= set(d0["params"])
-    z0 = next(d for d in t["defects"] if d["kind"] == "contour")
+    z0 = next(d for d in truth["defects"] if d["kind"] == "contour")
     assert np.asarray(z0["params"]["polyline"]).shape[1] == 3
     scan, _ = read_mesh(paths["scan"])
     assert np.array_equal(scan.vertices, c.scan.vertices) and np.array_equal(scan.faces, c.scan.faces)
