@@ -1,5 +1,9 @@
 """Tests of bofr_core.io: every format, vertex-order preservation, repairs,
-bad inputs, bit-exact round trips and atomic writes."""
+bad inputs, bit-exact round trips, atomic writes, and legacy VTK/VTP files read
+exactly as VTK's own readers read them.
+
+(Over 500 lines: one short test per format and rule; hostile input and the
+fuzz corpus are in test_io_fuzz.py.)"""
 from __future__ import annotations
 
 import json
@@ -384,7 +388,7 @@ def test_permission_error_is_input_error(tmp_path, monkeypatch):
     def deny(*a, **k):
         raise PermissionError(13, "Permission denied")
 
-    monkeypatch.setattr("bofr_core.io.open", deny, raising=False)
+    monkeypatch.setattr(os, "open", deny)  # only while read_mesh opens the file
     raises(p, "cannot read", "Permission denied")
 
 
@@ -393,8 +397,8 @@ def test_empty_and_point_cloud(tmp_path):
     raises(write(tmp_path, "e.stl", "solid x\nendsolid x\n"), "no vertices")
     raises(write(tmp_path, "e.obj", ""), "no vertices")
     cloud = ply_binary(V, [])
-    raises(write(tmp_path, "cloud.ply", cloud), "has 6 points but no triangles", "MeshLab")
-    raises(write(tmp_path, "cloud.obj", "v 0 0 0\nv 1 0 0\n"), "2 points but no triangles")
+    raises(write(tmp_path, "cloud.ply", cloud), "no faces: this is a point cloud of 6 points", "mesh it first")
+    raises(write(tmp_path, "cloud.obj", "v 0 0 0\nv 1 0 0\n"), "point cloud of 2 points")
 
 
 def test_nan_and_out_of_range(tmp_path):
@@ -446,9 +450,9 @@ def test_malformed_ascii(tmp_path):
 
 
 def test_corrupt_vtk_files(tmp_path):
-    raises(write(tmp_path, "bad.vtp", "<VTKFile garbage"), "VTK could not read")
+    raises(write(tmp_path, "bad.vtp", "<VTKFile garbage"), "not a readable VTK XML file", "line 1")
     raises(write(tmp_path, "bad.vtk", "# vtk DataFile Version 3.0\nx\nASCII\nDATASET POLYDATA\n"
-                 "POINTS 4 float\n0 0 0 1 0 0\n"), "VTK could not read")
+                 "POINTS 4 float\n0 0 0 1 0 0\n"), "byte 66", "ends after 6 of the 12 coordinates of the 4 POINTS")
     raises(write(tmp_path, "img.vtk", "# vtk DataFile Version 3.0\nx\nASCII\n"
                  "DATASET STRUCTURED_POINTS\n"), "STRUCTURED_POINTS")
     raises(write(tmp_path, "notvtk.vtk", "hello"), "not a legacy VTK")
@@ -457,8 +461,7 @@ def test_corrupt_vtk_files(tmp_path):
     pv.PolyData(g.vertices, faces=np.c_[np.full(g.n_faces, 3), g.faces].ravel()).save(
         tmp_path / "full.vtk", binary=True)
     data = (tmp_path / "full.vtk").read_bytes()
-    # VTK reports this one only as a warning ("Error reading binary data!")
-    raises(write(tmp_path, "cut.vtk", data[:len(data) // 2]), "VTK could not read")
+    raises(write(tmp_path, "cut.vtk", data[:len(data) // 2]), "POLYGONS connectivity", "truncated")
 
 
 # ================================================================ repairs and warnings
@@ -496,3 +499,120 @@ def test_report_is_json_serialisable(tmp_path):
     d = json.loads(json.dumps(rep.to_dict()))
     assert d["path"].endswith("part.off") and d["polygons_triangulated"] == 1
     assert d["n_faces"] == 4 and isinstance(d["warnings"], list)
+
+
+# ================================================================ VTK files: same as VTK's own readers
+def _vtk_poly(dtype):
+    """A polydata with polygons, a strip, a line, a vertex, point data of every kind and cell data."""
+    from vtkmodules.util.numpy_support import numpy_to_vtk
+    from vtkmodules.vtkCommonCore import vtkPoints
+    from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+
+    def cells(lists):
+        ca = vtkCellArray()
+        for ids in lists:
+            ca.InsertNextCell(len(ids), ids)
+        return ca
+
+    v = np.random.default_rng(1).normal(size=(9, 3)) * 10
+    pd = vtkPolyData()
+    pts = vtkPoints()
+    pts.SetData(numpy_to_vtk(v.astype(dtype), deep=True))
+    pd.SetPoints(pts)
+    pd.SetPolys(cells([[0, 1, 2], [2, 3, 4, 5], [5, 6, 7]]))
+    pd.SetStrips(cells([[1, 2, 3, 4, 5]]))
+    pd.SetLines(cells([[0, 8]]))
+    pd.SetVerts(cells([[7]]))
+    for name, a in (("s", np.arange(9.0)), ("vec", v * 2), ("two", np.ones((9, 2))),
+                    ("ints", np.arange(9, dtype=np.int32)), ("u8", np.arange(9, dtype=np.uint8))):
+        arr = numpy_to_vtk(a, deep=True)
+        arr.SetName(name)
+        pd.GetPointData().AddArray(arr)
+    pd.GetPointData().SetActiveScalars("s")
+    pd.GetPointData().SetActiveVectors("vec")
+    c = numpy_to_vtk(np.arange(6.0), deep=True)
+    c.SetName("per_cell")
+    pd.GetCellData().AddArray(c)
+    return pd
+
+
+def _vtk_reference(path, reader):
+    """What the former VTK-based reader made of ``path``: vertices, polygons + strips, point data."""
+    from vtkmodules.util.numpy_support import vtk_to_numpy
+
+    def _strips(counts, flat):  # the former reader's loop
+        tris, s = [], 0
+        for c in counts:
+            ids = flat[s:s + c]
+            tris += [(ids[i], ids[i + 1], ids[i + 2]) if i % 2 == 0 else (ids[i + 1], ids[i], ids[i + 2])
+                     for i in range(c - 2)]
+            s += c
+        return np.full(len(tris), 3, dtype=np.int64), np.asarray(tris, dtype=np.int64).ravel()
+
+    reader.SetFileName(str(path))
+    reader.Update()
+    ds = reader.GetOutput()
+
+    def cl(ca):
+        off = vtk_to_numpy(ca.GetOffsetsArray()).astype(np.int64)
+        return np.diff(off), vtk_to_numpy(ca.GetConnectivityArray()).astype(np.int64)
+
+    v = vtk_to_numpy(ds.GetPoints().GetData()).astype(np.float64).reshape(-1, 3)
+    (pc, pf), (sc, sf) = cl(ds.GetPolys()), _strips(*cl(ds.GetStrips()))
+    pd = {}
+    for i in range(ds.GetPointData().GetNumberOfArrays()):
+        arr = ds.GetPointData().GetArray(i)
+        if arr is not None and arr.GetName() and arr.GetNumberOfComponents() in (1, 3):
+            pd[arr.GetName()] = vtk_to_numpy(arr).astype(np.float64)
+    return v, np.r_[pc, sc], np.r_[pf, sf], pd
+
+
+def _same_as_vtk(path, reader, ours):
+    v, counts, flat, pd = _vtk_reference(path, reader)
+    raw = ours(path, path.read_bytes())
+    assert raw.vertices.tobytes() == v.tobytes()
+    assert np.array_equal(raw.counts, counts) and np.array_equal(raw.flat, flat)
+    assert raw.ignored_cells == 2 and list(raw.point_data) == list(pd) == ["s", "vec", "ints", "u8"]
+    for k in pd:
+        assert raw.point_data[k].tobytes() == pd[k].tobytes()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("version", [42, 51])
+@pytest.mark.parametrize("binary", [False, True])
+def test_legacy_vtk_reads_as_vtk_does(tmp_path, dtype, version, binary):
+    from vtkmodules.vtkIOLegacy import vtkPolyDataReader, vtkPolyDataWriter
+
+    from bofr_core.io._vtk import _read_vtk
+
+    w = vtkPolyDataWriter()
+    w.SetInputData(_vtk_poly(dtype))
+    w.SetFileName(str(tmp_path / "p.vtk"))
+    w.SetFileVersion(version)
+    (w.SetFileTypeToBinary if binary else w.SetFileTypeToASCII)()
+    w.Write()
+    _same_as_vtk(tmp_path / "p.vtk", vtkPolyDataReader(), _read_vtk)
+
+
+@pytest.mark.parametrize("mode", ["ascii", "binary", "raw", "base64"])
+@pytest.mark.parametrize("compressor", ["None", "ZLib", "LZMA", "LZ4"])
+@pytest.mark.parametrize("header,order", [("UInt32", "LittleEndian"), ("UInt64", "BigEndian")])
+def test_vtp_reads_as_vtk_does(tmp_path, mode, compressor, header, order):
+    from vtkmodules.vtkIOXML import vtkXMLPolyDataReader, vtkXMLPolyDataWriter
+
+    from bofr_core.io._vtp import _read_vtp
+
+    w = vtkXMLPolyDataWriter()
+    w.SetInputData(_vtk_poly(np.float32 if order == "BigEndian" else np.float64))
+    w.SetFileName(str(tmp_path / "p.vtp"))
+    if mode in ("ascii", "binary"):
+        (w.SetDataModeToAscii if mode == "ascii" else w.SetDataModeToBinary)()
+    else:
+        w.SetDataModeToAppended()
+        w.SetEncodeAppendedData(mode == "base64")
+    getattr(w, f"SetCompressorTypeTo{compressor}")()
+    getattr(w, f"SetHeaderTypeTo{header}")()
+    getattr(w, f"SetByteOrderTo{order}")()
+    w.SetBlockSize(64)  # several compressed blocks per array
+    w.Write()
+    _same_as_vtk(tmp_path / "p.vtp", vtkXMLPolyDataReader(), _read_vtp)
