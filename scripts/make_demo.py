@@ -5,7 +5,9 @@ A bent 480 x 350 mm aluminium panel with three holes: the nominal CAD mesh
 isometric gravity sag, known hole shifts, contour offsets and a dent, 25 um
 scanner noise at 95 %), and the ground truth. Units are millimetres.
 
-Run from the repository root:  python resources/demo/make_demo.py
+Writes into the package data folder bofr_core/data/demo (shipped in the wheel
+and the desktop bundle, found with bofr_core.data.demo_case()).
+Run from the repository root:  python scripts/make_demo.py
 """
 from __future__ import annotations
 
@@ -13,8 +15,9 @@ import shutil
 import sys
 from pathlib import Path
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+HERE = ROOT / "bofr_core" / "data" / "demo"
+sys.path.insert(0, str(ROOT))
 
 from bofr_core.synthetic import make_case, write_case  # noqa: E402
 
