@@ -17,10 +17,14 @@ import numpy as np
 from ..mesh import Mesh
 from .bending import Bender, Embedding
 from .case import Case, Defect
+from .clutter import add_clutter
 from .contour import normal_out
+from .conditions import ScanConditions, resolve_case
 from .designs import NOISE_95_MM, NOISE_SIGMA_MM, PAPER_TABLE1, RAMP_MM, Design, get_design
 from .meshing import cad_mesh, mesh_sheet
+from .scanning import mesh_sheet_uneven, occlude, place_occlusions
 from .sheet import Boundary, Sheet
+from .surfaces import SurfaceBender, cad_mesh_doubly, exact_curved_truth
 
 
 @dataclass
@@ -39,6 +43,7 @@ class State:
     s: np.ndarray
     cad_boundary: Boundary
     scale: float
+    occluded: bool = False
 
 
 def seeded_rng(seed: int, name: str, stream: int) -> np.random.Generator:
@@ -137,10 +142,10 @@ def unique_edges(faces: np.ndarray, n: int) -> np.ndarray:
 
 
 def assemble(st: State, cad: Mesh, name: str, seed: int, pose: Optional[np.ndarray],
-              info: dict) -> Case:
-    """Positions, noise, pose and truth for the sheet points of st."""
+             info: dict, rng_key: Optional[str] = None) -> Case:
+    """Positions, noise, pose and truth for the sheet points of st (noise seeded by ``rng_key``, default name)."""
     n = len(st.uv)
-    noise = seeded_rng(seed, name, 0).normal(0.0, NOISE_SIGMA_MM, n)
+    noise = seeded_rng(seed, rng_key or name, 0).normal(0.0, NOISE_SIGMA_MM, n)
     hn = st.man_sheet.dent_height(st.uv)
     man, man_n = st.bender.nominal.map(st.uv, hn + noise)
     scan, scan_n = st.free.map(st.uv, hn + noise)
@@ -149,6 +154,8 @@ def assemble(st: State, cad: Mesh, name: str, seed: int, pose: Optional[np.ndarr
     scan_n = scan_n @ T[:3, :3].T
     defects = _defects(st)
     kda, ids = _truth_arrays(st, defects)
+    if st.design.surface is not None:
+        exact_curved_truth(st, defects, kda)
     manufactured = Mesh(man, st.faces, f"{name}_manufactured")
     case = Case(name, cad, Mesh(scan, st.faces.copy(), f"{name}_scan"), manufactured, defects, kda, ids, T,
                 NOISE_SIGMA_MM, info, noise, man_n, scan_n, st)
@@ -176,7 +183,7 @@ def assemble(st: State, cad: Mesh, name: str, seed: int, pose: Optional[np.ndarr
     return case
 
 
-def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
+def make_case(name: str, seed: int = 0, pose: bool = False, conditions: Optional[ScanConditions] = None) -> Case:
     """Build one synthetic case study.
 
     Parameters
@@ -186,13 +193,20 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
         480 x 350 mm panel, different defects and sag), ``"B"`` (outline with
         convex and concave arcs), ``"C"`` (cylindrical skin, R = 1500 mm,
         995 x 712 mm developed; curvature-aware CAD, denser than Table 1's,
-        see docs/synthetic.md), ``"D"`` (large flat panel, 1265 x ~800 mm).
+        see docs/synthetic.md), ``"D"`` (large flat panel, 1265 x ~800 mm);
+        or one of the real-scan cases of :data:`~.conditions.REAL_CASES`
+        (``"R1"`` ... ``"R5"``: one flat panel with 18 mm of sag scanned with
+        occlusions, uneven density, clutter or as a point cloud; ``"S1"``,
+        ``"S2"``: doubly curved skins with an elastic free state).
     seed : int
         Seed of the measurement noise (and of the pose). Same seed, same
         bit-identical case.
     pose : bool
         Apply a random rigid scanner pose (rotation + up to 200 mm translation
         per axis) to the scan; recorded in ``case.pose``.
+    conditions : ScanConditions, optional
+        How the part is scanned; default: the case's own (none for A1 ... D,
+        whose cases are then built exactly as before these options existed).
 
     Returns
     -------
@@ -200,13 +214,19 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
         Meshes in mm; see :class:`Case` for the truth fields.
     """
     t0 = time.perf_counter()
-    design = get_design(name)
+    design_name, default_conditions = resolve_case(name)
+    cond = default_conditions if conditions is None else conditions
+    design = get_design(design_name)
     nominal = Sheet(design, manufactured=False)
     man = Sheet(design, manufactured=True)
     ext = nominal.boundary(1.0).points
-    bender = Bender(design, ext)
-    cad, cad_b, cad_how = cad_mesh(design, nominal, bender)
-    uv, tri, b, h_scan = mesh_sheet(man, design.n_scan)
+    curved2 = design.surface is not None
+    bender = SurfaceBender(design, ext) if curved2 else Bender(design, ext)
+    cad, cad_b, cad_how = cad_mesh_doubly(design, nominal, bender) if curved2 else cad_mesh(design, nominal, bender)
+    if cond.uneven:
+        uv, tri, b, h_scan = mesh_sheet_uneven(man, design.n_scan)
+    else:
+        uv, tri, b, h_scan = mesh_sheet(man, design.n_scan)
     nb = len(b.points)
     loop = np.full(len(uv), -1)
     loop[:nb] = b.loop
@@ -214,22 +234,52 @@ def make_case(name: str, seed: int = 0, pose: bool = False) -> Case:
     segi[:nb] = b.seg
     s = np.zeros(len(uv))
     s[:nb] = b.s
-    free, scale, _ = bender.solve(uv, man.dent_height(uv), design.bend.sag_mm)
-    st = State(design, nominal, man, bender, free, uv, tri, loop, segi, s, cad_b, scale)
+    patches: list[dict] = []
+    if cond.occlusions:
+        patches = place_occlusions(design, man, cond.occlusions, seeded_rng(seed, design_name, 2))
+        partial = State(design, nominal, man, bender, None, uv, tri, loop, segi, s, cad_b, 0.0)
+        partial, patches = occlude(partial, patches)
+        uv, tri, loop, segi, s = partial.uv, partial.faces, partial.loop, partial.seg, partial.s
+    target = design.elastic_sag_mm if curved2 else design.bend.sag_mm
+    free, scale, _ = bender.solve(uv, man.dent_height(uv), target)
+    st = State(design, nominal, man, bender, free, uv, tri, loop, segi, s, cad_b, scale, occluded=bool(patches))
     T = None
     if pose:
-        T = _random_pose(seeded_rng(seed, name, 1), free.map(uv)[0].mean(axis=0))
+        T = _random_pose(seeded_rng(seed, design_name, 1), free.map(uv)[0].mean(axis=0))
     bb = ext.max(0) - ext.min(0)
-    info: dict = dict(
-        name=name, seed=int(seed), units="mm", flat=design.radius is None,
-        cylinder_radius_mm=design.radius, size_uv_mm=[float(bb[0]), float(bb[1])],
-        sheet_area_mm2=nominal.area(), target_sag_mm=design.bend.sag_mm,
-        bend=dict(direction_deg=bender.phi, profile=design.bend.profile,
-                  supports=list(design.bend.supports), curvature_scale=scale,
-                  max_delta_curvature_per_mm=float(np.abs(scale * bender.m).max())),
-        scan_spacing_mm=h_scan, **cad_how, noise_95_mm=NOISE_95_MM,
-        paper=dict(zip(("n_scan", "n_cad", "scan_density_per_cm2", "cad_density_per_cm2"), PAPER_TABLE1[name])),
-        pose_applied=bool(pose))
-    case = assemble(st, cad, name, seed, T, info)
+    if curved2:
+        shape = dict(flat=False, cylinder_radius_mm=None, surface=design.surface[0],
+                     surface_radius_mm=design.surface[1], size_uv_mm=[float(bb[0]), float(bb[1])],
+                     sheet_area_mm2=nominal.area(), target_sag_mm=target,
+                     free_state=dict(kind="elastic normal sag", profile="-scale sin(pi u') sin(pi v')",
+                                     scale_mm=scale))
+    else:
+        shape = dict(
+            flat=design.radius is None, cylinder_radius_mm=design.radius, size_uv_mm=[float(bb[0]), float(bb[1])],
+            sheet_area_mm2=nominal.area(), target_sag_mm=design.bend.sag_mm,
+            bend=dict(direction_deg=bender.phi, profile=design.bend.profile,
+                      supports=list(design.bend.supports), curvature_scale=scale,
+                      max_delta_curvature_per_mm=float(np.abs(scale * bender.m).max())))
+    paper = PAPER_TABLE1.get(name)
+    info: dict = dict(name=name, seed=int(seed), units="mm", **shape, scan_spacing_mm=h_scan, **cad_how,
+                      noise_95_mm=NOISE_95_MM)
+    if paper is not None:
+        info["paper"] = dict(zip(("n_scan", "n_cad", "scan_density_per_cm2", "cad_density_per_cm2"), paper))
+    info["pose_applied"] = bool(pose)
+    if cond.active:
+        info["design"] = design_name
+        info["scan_conditions"] = cond.to_dict()
+    if patches:
+        info["occlusions"] = patches
+    case = assemble(st, cad, name, seed, T, info, rng_key=design_name)
+    if curved2:  # the membrane strain the elastic free state carries (outside the dents too)
+        m0, s0 = case.noise_free()
+        e = unique_edges(st.faces, len(uv))
+        strain = np.linalg.norm(np.diff(s0.vertices[e], axis=1)[:, 0], axis=1) / np.linalg.norm(
+            np.diff(m0.vertices[e], axis=1)[:, 0], axis=1) - 1.0
+        info["free_state"].update(membrane_strain_rms=float(np.sqrt(np.mean(strain ** 2))),
+                                  membrane_strain_max=float(np.abs(strain).max()))
+    if cond.clutter:
+        case = add_clutter(case, cond.clutter, seed, design_name)
     info["build_seconds"] = time.perf_counter() - t0
     return case

@@ -83,7 +83,14 @@ class Case:
     manufactured_normals : ndarray, shape (n_scan, 3)
         Exact sheet normals at the manufactured vertices (CAD frame).
     scan_normals : ndarray, shape (n_scan, 3)
-        Exact sheet normals at the scan vertices (scan frame, pose applied).
+        Exact sheet normals at the scan vertices (scan frame, pose applied);
+        for an elastic free state (doubly curved cases) the direction the
+        offsets and the noise were applied along (the nominal normal, carried).
+    clutter_vertex_ids : dict of str to ndarray
+        Scan vertices that are not the part, per kind (``"bars"``, ``"table"``,
+        ``"touching"``); empty for a clean scan. Their ``manufactured``
+        positions are where they were in the free-state set-up (CAD frame),
+        their ``kda`` 0; they belong to no defect.
     """
 
     name: str
@@ -100,6 +107,14 @@ class Case:
     manufactured_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     scan_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     _state: Any = field(default=None, repr=False)
+    clutter_vertex_ids: dict = field(default_factory=dict)
+
+    def clutter_mask(self) -> np.ndarray:
+        """True for the scan vertices that are not the part, shape (n_scan,)."""
+        mask = np.zeros(self.scan.n_vertices, bool)
+        for ids in self.clutter_vertex_ids.values():
+            mask[np.asarray(ids, np.int64)] = True
+        return mask
 
     def noise_free(self) -> tuple[Mesh, Mesh]:
         """The manufactured and scan meshes with the normal noise removed.

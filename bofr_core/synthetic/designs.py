@@ -3,7 +3,10 @@
 
 The six virtual parts as data: outline (corners, fillets, edge bulges),
 holes, contour zones and dents with their known amplitudes, and the
-free-state bend; sized to the paper's Table 1 (docs/synthetic.md).
+free-state bend; sized to the paper's Table 1 (docs/synthetic.md). Three
+more parts for scans made the way real parts are scanned (issue 10): a flat
+panel with a large sag (``R``) and two doubly curved skins with an elastic
+free state (``S1`` sphere, ``S2`` saddle).
 """
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ NOISE_95_MM = 0.025  # measurement noise, 25 um at 95 % (paper Section 3.2)
 NOISE_SIGMA_MM = NOISE_95_MM / 1.96
 CHORD_TOL_MM = 0.02  # max chord-to-arc deviation on curved contour edges
 CAD_CHORD_TOL_MM = 0.005  # max distance of a curved CAD's flat facets from the nominal surface
+CAD_CHORD_TOL_DOUBLY_MM = 0.010  # the same for a doubly curved CAD (5 um would need more CAD than scan vertices)
 CAD_MAX_ASPECT = 15.0  # curved CAD: spacing along the straight generators / across them, at most
 RAMP_MM = 10.0  # contour-zone transition length
 
@@ -89,6 +93,8 @@ class Design:
     n_scan: int
     n_cad: int
     radius: Optional[float] = None  # cylinder radius (curved skin), None = flat
+    surface: Optional[tuple] = None  # doubly curved nominal: ("sphere" | "saddle", radius mm)
+    elastic_sag_mm: float = 0.0  # doubly curved: largest normal sag of the elastic free state
 
 
 # The A family: one rounded 480 x 350 mm panel, same hole and zone places.
@@ -126,8 +132,31 @@ _OTHERS = {
 }
 
 
+# The designs behind the real-scan cases (issue 10), on the A outline: holes
+# (shift um, direction deg), zones (offset um), dents, bend, surface, elastic sag mm.
+_REAL = {
+    "R": ((500, 0, 1000), (60.0, 0.0, 200.0), (600, 0, 1200, 300),
+          [((330.0, 180.0), 25.0, 500.0), ((160.0, 110.0), 20.0, -350.0)], (0.0, "supported", (0.2, 0.8), 18.0),
+          None, 0.0),
+    "S1": ((800, 300, 0), (30.0, 150.0, 0.0), (300, 1500, 0, 800), [((330.0, 180.0), 25.0, 450.0)],
+           (0.0, "supported", (0.0, 1.0), 0.0), ("sphere", 2500.0), 3.0),
+    "S2": ((0, 1500, 300), (0.0, 250.0, 100.0), (1500, 300, 800, 0), [((330.0, 180.0), 25.0, -400.0)],
+           (0.0, "supported", (0.0, 1.0), 0.0), ("saddle", 2500.0), 3.0),
+}
+DESIGNS: tuple[str, ...] = CASES + tuple(_REAL)
+"""Every design name (the real-scan case names of :mod:`.conditions` map onto ``R``)."""
+
+
 def get_design(name: str) -> Design:
-    """The design of case ``name`` (one of :data:`CASES`; InputError otherwise)."""
+    """The design ``name`` (one of :data:`DESIGNS`; InputError otherwise)."""
+    if name in _REAL:
+        shifts, angles, offsets, dents, bend, surface, elastic = _REAL[name]
+        corners, fillets, bulges = _A_OUTLINE
+        holes = [(z, c, r, a, ang) for (z, c, r), a, ang in zip(_A_HOLES, shifts, angles)]
+        zones = [(z, sd, f0, f1, o) for (z, sd, f0, f1), o in zip(_A_ZONES, offsets)]
+        return Design(name, list(corners), dict(fillets), dict(bulges), [HoleSpec(*h) for h in holes],
+                      [ZoneSpec(*z) for z in zones], [DentSpec(*d) for d in dents], BendSpec(*bend),
+                      PAPER_TABLE1["A1"][0], PAPER_TABLE1["A1"][1], surface=surface, elastic_sag_mm=elastic)
     if name in _A_VARIANTS:
         shifts, angles, offsets, dents, bend = _A_VARIANTS[name]
         outline = _A_OUTLINE
@@ -137,7 +166,7 @@ def get_design(name: str) -> Design:
     elif name in _OTHERS:
         outline, holes, zones, dents, bend, radius = _OTHERS[name]
     else:
-        raise InputError(f"unknown case {name!r}; choose one of {', '.join(CASES)}")
+        raise InputError(f"unknown design {name!r}; choose one of {', '.join(DESIGNS)}")
     corners, fillets, bulges = outline
     n_scan, n_cad = PAPER_TABLE1[name][:2]
     return Design(name, list(corners), dict(fillets), dict(bulges), [HoleSpec(*h) for h in holes],

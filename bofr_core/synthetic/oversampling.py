@@ -88,6 +88,9 @@ def subdivided(case: Case, n_vertices: int = 200_000, seed: int = 1) -> Case:
     if st is None:
         raise InputError("subdivided() needs a case built by make_case() (this one has no sheet state, e.g. "
                          "it was read from files); build it with make_case(name)")
+    if st.occluded or case.clutter_vertex_ids:
+        raise InputError(f"subdivided() over-samples clean scans only; case {case.name} has occlusions or clutter: "
+                         "build it without them (make_case(name, conditions=ScanConditions()))")
     V, E, F = len(st.uv), len(unique_edges(st.faces, len(st.uv))), len(st.faces)
     levels, best = 0, abs(np.log(V / n_vertices))
     for lev in range(1, 6):

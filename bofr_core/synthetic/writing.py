@@ -21,10 +21,14 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
     """Write a case beside its truth.
 
     Files: ``cad.ply``, ``scan.ply`` and ``manufactured.ply`` (binary PLY,
-    float64, header comment ``units mm``; scan and manufactured carry the
+    float64, header comment ``units mm``; manufactured carries the
     per-vertex ``kda``), ``truth.json`` (``"units": "mm"``, defects with their
     params, kda and defect vertex ids as lists, pose, info) and ``truth.npz``
-    (kda, noise, normals, defect ids as arrays).
+    (kda, noise, normals, defect ids as arrays). A case scanned as a point
+    cloud (``info["scan_conditions"]["points"]``) has ``scan.ply`` without
+    faces or ``scan.xyz`` instead; one with clutter lists its clutter
+    vertices in ``truth.json`` (``clutter_vertex_ids``, per kind) and
+    ``truth.npz`` (``clutter/<kind>``).
 
     Parameters
     ----------
@@ -38,18 +42,24 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
         ``"cad"``, ``"scan"``, ``"manufactured"``, ``"truth"``, ``"arrays"``.
     """
     from ..files import atomic_write_bytes, atomic_write_text, to_json
-    from ..io import write_mesh  # VTK: only when writing
+    from ..io import write_mesh, write_points  # VTK: only when writing
 
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     paths = {k: d / f"{k}.ply" for k in ("cad", "scan", "manufactured")}
+    points = (case.info.get("scan_conditions") or {}).get("points")
+    if points == "xyz":
+        paths["scan"] = d / "scan.xyz"
     paths["truth"] = d / "truth.json"
     paths["arrays"] = d / "truth.npz"
     paths["zones"] = d / "zones.json"
     note = f"BOFR synthetic case {case.name} (seed {case.info.get('seed')})"
     write_mesh(paths["cad"], case.cad, {}, comment=f"{note}: nominal CAD")
     # The scan carries no ground truth: it must look like a scanner's output.
-    write_mesh(paths["scan"], case.scan, {}, comment=f"{note}: free-state scan")
+    if points:
+        write_points(paths["scan"], case.scan.vertices, comment=f"{note}: free-state scan, points only")
+    else:
+        write_mesh(paths["scan"], case.scan, {}, comment=f"{note}: free-state scan")
     write_mesh(paths["manufactured"], case.manufactured, {"kda": case.kda},
                comment=f"{note}: true registration of the scan vertices (CAD frame)")
     truth = dict(
@@ -59,12 +69,15 @@ def write_case(case: Case, directory: PathLike) -> dict[str, Path]:
         defects=[dict(id=df.id, kind=df.kind, zone=df.zone, amplitude_mm=df.amplitude_mm, params=df.params)
                  for df in case.defects],
         kda=case.kda, defect_vertex_ids=case.defect_vertex_ids)
+    if case.clutter_vertex_ids:
+        truth["clutter_vertex_ids"] = case.clutter_vertex_ids
     atomic_write_text(paths["truth"], to_json(truth))
     atomic_write_text(paths["zones"], to_json(contour_zones(case), indent=None))
     buf = _io.BytesIO()
     np.savez_compressed(buf, kda=case.kda, noise=case.noise, manufactured_normals=case.manufactured_normals,
                         scan_normals=case.scan_normals, pose=case.pose,
-                        **{f"ids/{k}": v for k, v in case.defect_vertex_ids.items()})
+                        **{f"ids/{k}": v for k, v in case.defect_vertex_ids.items()},
+                        **{f"clutter/{k}": v for k, v in case.clutter_vertex_ids.items()})
     atomic_write_bytes(paths["arrays"], buf.getvalue())
     return paths
 

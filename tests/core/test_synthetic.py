@@ -379,3 +379,115 @@ def test_subdivided_scan_samples_the_same_part():
     assert np.quantile(strain, 0.99) < 1e-4
     assert sub.info["sag_mm"] == pytest.approx(c.info["sag_mm"], rel=1e-3)
     assert np.std(sub.noise) == pytest.approx(sub.noise_sigma_mm, rel=0.05)
+
+
+# ---------------------------------------------------------------- scans as real parts are scanned (issue 10)
+def test_clean_conditions_build_the_paper_cases_unchanged():
+    a, b = case("A1"), S.make_case("A1", conditions=S.ScanConditions())
+    assert np.array_equal(a.scan.vertices, b.scan.vertices) and np.array_equal(a.scan.faces, b.scan.faces)
+    assert "scan_conditions" not in a.info and not a.clutter_vertex_ids
+
+
+def test_real_cases_share_one_part_and_clutter_is_exact():
+    r1 = case("R1")
+    for name, kinds in (("R2", {"bars"}), ("R3", {"table", "touching"})):
+        c = case(name)
+        assert set(c.clutter_vertex_ids) == kinds
+        m = c.clutter_mask()
+        keep = np.flatnonzero(~m)
+        assert np.array_equal(c.scan.vertices[keep], r1.scan.vertices)  # same part, same noise, same order
+        new = np.full(c.scan.n_vertices, -1)
+        new[keep] = np.arange(len(keep))
+        assert np.array_equal(new[c.scan.faces[(~m[c.scan.faces]).all(axis=1)]], r1.scan.faces)
+        for k, ids in c.defect_vertex_ids.items():
+            assert np.array_equal(new[ids], r1.defect_vertex_ids[k]) and not m[ids].any()
+        assert np.all(c.kda[m] == 0) and 0 < m[: len(m) // 2].sum() < m.sum()  # interleaved, not appended
+
+
+def test_support_bars_are_separate_pieces_ten_millimetres_below_the_part():
+    from scipy.spatial import cKDTree
+
+    from bofr_core.isolate import vertex_pieces
+
+    c = case("R2")
+    bars = c.clutter_vertex_ids["bars"]
+    part = np.flatnonzero(~c.clutter_mask())
+    assert 0.07 < len(bars) / len(part) < 0.11  # "about 9 %"
+    d, _ = cKDTree(c.scan.vertices[part]).query(c.scan.vertices[bars])
+    assert d.min() > 9.5
+    labels, k = vertex_pieces(c.scan)
+    assert k == 3 and set(labels[bars]) == {1, 2}
+
+
+def test_touching_tab_is_joined_to_the_outer_edge_and_beyond_it():
+    c = case("R3")
+    tab = c.clutter_vertex_ids["touching"]
+    on_tab = np.isin(c.scan.faces, tab)
+    joint = c.scan.faces[on_tab.any(axis=1) & ~on_tab.all(axis=1)]
+    part_side = np.setdiff1d(joint.ravel(), tab)
+    assert len(part_side) >= 5 and not c.clutter_mask()[part_side].any()
+    man = c.manufactured.vertices
+    assert man[tab, 1].max() < 0.0 or man[tab, 0].min() > 480.0 or man[tab, 1].min() > 350.0 or man[tab, 0].max() < 0
+
+
+def test_occlusions_cut_the_edge_and_keep_clear_of_the_defects():
+    c = case("R1")
+    patches = c.info["occlusions"]
+    assert len(patches) == 4 and sum(p["cuts_edge"] for p in patches) == 2
+    assert all(p["removed_vertices"] > 0 for p in patches)
+    for d in c.defects:  # hole loops whole, zones and dents untouched
+        if d.kind == "hole":
+            assert len(c.defect_vertex_ids[d.id]) >= 16
+    counts = np.bincount(c.scan.boundary_edges.ravel(), minlength=c.scan.n_vertices)
+    assert set(np.unique(counts)) <= {0, 2}  # a manifold sheet: no bow ties
+    assert len(c.scan.boundary_loops) == 3 + 1 + 2  # holes, contour, the two inner patches
+    with pytest.raises(InputError, match="clean scans only"):
+        S.subdivided(c)
+
+
+def test_uneven_density_doubles_one_half():
+    c = case("R1")
+    u = c.manufactured.vertices[:, 0]
+    assert 1.7 < (u < 240).sum() / (u >= 240).sum() < 2.3
+
+
+@pytest.mark.parametrize("name", ["S1", "S2"])
+def test_doubly_curved_skin_with_an_elastic_free_state(name):
+    c = case(name)
+    assert c.info["cad_max_chord_mm"] <= 0.010 and c.cad.n_vertices < c.scan.n_vertices
+    fs = c.info["free_state"]
+    assert c.info["sag_mm"] == pytest.approx(3.0, abs=1e-9)
+    assert 3e-4 < fs["membrane_strain_rms"] < 1e-3 and fs["membrane_strain_max"] == pytest.approx(3.0 / 2500, rel=0.05)
+    emb = c._state.bender.nominal
+    m0, _ = c.noise_free()
+    uv = c._state.uv
+    pts, _ = emb.map(uv, c._state.man_sheet.dent_height(uv))
+    assert np.abs(m0.vertices - pts).max() < 1e-9  # the truth lies on the nominal surface (+ dents)
+    for d in (d for d in c.defects if d.kind == "hole" and d.amplitude_mm > 0):
+        shift = d.params["manufactured_centre"] - d.params["centre"]
+        n = d.params["normal"]
+        assert d.amplitude_mm == pytest.approx(np.linalg.norm(shift - (shift @ n) * n), abs=1e-12)
+
+
+def test_point_cloud_output_and_clutter_truth_on_disk(tmp_path):
+    from bofr_core.io._points import is_point_cloud, read_points
+
+    c = S.make_case("A1", conditions=S.ScanConditions(clutter=("bars",), points="xyz"))
+    paths = S.write_case(c, tmp_path)
+    assert paths["scan"].name == "scan.xyz" and is_point_cloud(paths["scan"])
+    pts, _, _ = read_points(paths["scan"])
+    assert np.array_equal(pts, c.scan.vertices)
+    truth = json.loads(paths["truth"].read_text())
+    assert np.array_equal(truth["clutter_vertex_ids"]["bars"], c.clutter_vertex_ids["bars"])
+    assert truth["info"]["scan_conditions"]["points"] == "xyz"
+
+
+def test_synth_cli_options(tmp_path):
+    from bofr_core.cli import main
+
+    assert main(["synth", "R4", "-o", str(tmp_path / "r4"), "--quiet"]) == 0
+    assert (tmp_path / "r4" / "scan.ply").read_bytes().count(b"element face") == 0
+    assert main(["synth", "A1", "-o", str(tmp_path / "a"), "--occlusions", "2", "--uneven", "--quiet"]) == 0
+    truth = json.loads((tmp_path / "a" / "truth.json").read_text())
+    assert truth["info"]["scan_conditions"] == {"clutter": [], "occlusions": 2, "uneven": True, "points": None}
+    assert main(["synth", "A1", "-o", str(tmp_path / "b"), "--clutter", "bars,magnets"]) == 2
