@@ -4,10 +4,12 @@
 Real scans carry far more points than the registration needs (paper Section
 2.6). This inspects a subdivided, re-noised case-A1 scan of about 250,000
 vertices (``synthetic.subdivided``) with the default settings: the scan is
-simplified to ``--max-scan-triangles`` (default 20,000) with pymeshlab's
-quadric edge collapse, the search runs on that, and the selected member is
-carried to every one of the 250,000 vertices. It prints the wall time and
-peak memory of that run (target: <= 60 s, <= 3 GB), and how far its defect
+simplified to ``--max-scan-triangles`` (default 20,000) by quadric edge
+collapse (``bofr_core.simplify``), the sheet method searches on a further
+simplified copy and registers the selected member again on the 20,000
+triangles, which is carried to every one of the 250,000 vertices. It prints
+the wall time and peak memory of that run (targets: <= 30 s, <= 3 GB, issue
+11), and how far its defect
 measurements are from those of the ordinary full-resolution run on the
 4,000-vertex case A1 scan (and both from the known truth).
 
@@ -94,7 +96,7 @@ def main() -> None:
         "full_resolution_seconds": runs["full"]["seconds"],
         "max_abs_difference_um": max(abs(x["over_minus_full_um"]) for x in rows),
         "defects": rows,
-        "targets": {"seconds<=60": r["seconds"] <= 60, "peak<=3GB": r["peak_rss_mb"] <= 3072},
+        "targets": {"seconds<=30": r["seconds"] <= 30, "peak<=3GB": r["peak_rss_mb"] <= 3072},
     }
     print(f"over-sampled scan: {r['n_scan']} vertices (registered on {r['n_registered_mesh']}), "
           f"{r['seconds']:.1f} s, peak RSS {r['peak_rss_mb']:.0f} MB")

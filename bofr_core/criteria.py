@@ -12,6 +12,13 @@ The BOFR objectives, exactly as the paper defines them:
 * :func:`qos` -- quality of superposition (Eq. 7): percent of REG vertices
   farther than the scanner noise from the CAD surface.
 
+And one that is not the paper's, the thin-sheet method's first objective:
+
+* :func:`robust_fit` -- RMS of the two-way vertex-to-surface distances left
+  once the generalised ESD test has removed the outliers (the defects): how
+  well the registration fits where the part is good, which the defects do
+  not pin as they pin the Hausdorff distance (README, "The method").
+
 "The norm over vertices" (Eq. 4 and 6) is ``sqrt(sum(delta**2) / (n - 1))``:
 an RMS with Bessel's ``n - 1``, as the paper writes it.
 """
@@ -22,6 +29,7 @@ from typing import Optional
 
 import numpy as np
 
+from .measure.outliers import generalized_esd
 from .mesh import Mesh
 from .proximity import SurfaceQuery
 
@@ -146,6 +154,41 @@ def stretch(mesh: Mesh, scan_vertices: np.ndarray, reg_vertices: np.ndarray) -> 
     return _vertex_norm(per_vertex_stretch(mesh, scan_vertices, reg_vertices))
 
 
+def robust_fit(reg_to_cad: np.ndarray, cad_to_reg: np.ndarray, *, alpha: float = 0.05,
+               max_outlier_fraction: float = 0.1) -> float:
+    """Robust two-way fit distance, mm: RMS of the distances that are not outliers.
+
+    The two-way distances (every REG vertex to the CAD surface, every CAD
+    vertex to the REG surface, as in the Hausdorff distance) are pooled; the
+    generalised ESD test (:func:`bofr_core.measure.generalized_esd`, the
+    defect test's, same ``alpha`` and outlier fraction) removes their
+    outliers -- dents, shifted holes and contour zones, which no
+    registration should pull in -- and the RMS of the rest is returned.
+
+    Parameters
+    ----------
+    reg_to_cad : ndarray, shape (n_reg,)
+        Distance of every REG vertex to the CAD surface, mm.
+    cad_to_reg : ndarray, shape (n_cad,)
+        Distance of every CAD vertex to the REG surface, mm.
+    alpha, max_outlier_fraction : float
+        Of the ESD test.
+
+    Returns
+    -------
+    float
+        mm; NaN when there are no distances.
+    """
+    d = np.concatenate([np.asarray(reg_to_cad, dtype=np.float64).ravel(),
+                        np.asarray(cad_to_reg, dtype=np.float64).ravel()])
+    if d.size == 0:
+        return float("nan")
+    keep = np.ones(d.size, dtype=bool)
+    if d.size > 3:
+        keep[generalized_esd(d, alpha=alpha, max_outlier_fraction=max_outlier_fraction)] = False
+    return float(np.sqrt(np.mean(d[keep] ** 2)))
+
+
 def qos(reg_to_cad: np.ndarray, threshold: float = DEFAULT_NOISE_MM) -> float:
     """Quality of superposition (paper Eq. 7), percent.
 
@@ -176,6 +219,8 @@ class Criteria:
     ----------
     hausdorff, strain, stretch, qos : float
         Scalars as in the paper (mm, -, mm, percent).
+    fit : float
+        Robust two-way fit distance (:func:`robust_fit`), mm.
     reg_to_cad : ndarray, shape (n,)
         Per-vertex distance REG -> CAD surface, mm.
     vertex_strain : ndarray, shape (n,)
@@ -188,10 +233,12 @@ class Criteria:
     qos: float
     reg_to_cad: np.ndarray
     vertex_strain: np.ndarray
+    fit: float = float("nan")
 
     def scalars(self) -> dict[str, float]:
-        """The four scalars as a JSON-ready dict."""
-        return {"hausdorff": self.hausdorff, "strain": self.strain, "stretch": self.stretch, "qos": self.qos}
+        """The five scalars as a JSON-ready dict."""
+        return {"hausdorff": self.hausdorff, "strain": self.strain, "stretch": self.stretch, "qos": self.qos,
+                "fit": self.fit}
 
 
 def evaluate(
@@ -226,4 +273,5 @@ def evaluate(
         qos=qos(h.reg_to_cad, noise),
         reg_to_cad=h.reg_to_cad,
         vertex_strain=vs,
+        fit=robust_fit(h.reg_to_cad, h.cad_to_reg),
     )

@@ -208,30 +208,51 @@ class SheetModel:
         self.ring_mean = (sp.diags(1.0 / np.asarray(ring.sum(axis=1)).ravel()) @ ring).tocsr()
 
     def _gauss_newton_pattern(self) -> None:
-        """Sparse pattern of the Gauss-Newton matrix (fixed), in a fill-reducing dof order."""
+        """Sparse pattern of the Gauss-Newton matrix (fixed), in a fill-reducing dof order.
+
+        The matrix is made of 3x3 vertex blocks: the vertex pairs of every
+        triangle, every vertex and every bending flap. Its CSR arrays (rows
+        and, within a row, columns ascending in the new order) and the slot
+        of every contribution of :meth:`factor` (``pat_inv``) are laid out
+        block-wise, which only needs the vertex pairs sorted.
+        """
         f, n = self.scan.faces, self.scan.n_vertices
-        tri_dof = (3 * f[:, :, None] + np.arange(3)).reshape(-1, 9)  # (m, 9)
-        self.tri_dof = tri_dof
-        vtx_dof = (3 * np.arange(n)[:, None] + np.arange(3))  # (n, 3)
-        fd = self.flap_dof
-        rows = np.concatenate([np.repeat(tri_dof, 9, axis=1).ravel(), np.repeat(vtx_dof, 3, axis=1).ravel(),
-                               np.repeat(fd, 12, axis=1).ravel()])
-        cols = np.concatenate([np.tile(tri_dof, (1, 9)).ravel(), np.tile(vtx_dof, (1, 3)).ravel(),
-                               np.tile(fd, (1, 12)).ravel()])
+        self.tri_dof = (3 * f[:, :, None] + np.arange(3)).reshape(-1, 9)  # (m, 9)
         order = _vertex_order(self.scan, self.flaps)  # new position -> old vertex
         pos = np.empty(n, dtype=np.int64)
         pos[order] = np.arange(n)
-        dof_pos = (3 * pos[:, None] + np.arange(3)).ravel()  # old dof -> new dof
-        pr, pc = dof_pos[rows], dof_pos[cols]
-        nd = 3 * n
-        keys = pr * nd + pc
-        ukeys, pat_inv = np.unique(keys, return_inverse=True)
-        self.pat_inv = pat_inv.ravel()
-        urow = ukeys // nd
-        self.pat_indices = (ukeys % nd).astype(np.int32)
-        self.pat_indptr = np.searchsorted(urow, np.arange(nd + 1)).astype(np.int32)
-        self.dof_pos = dof_pos
-        self.nd = nd
+        # Vertex pairs of the contributions, in factor()'s order: triangles (m, 3, 3), vertices, flaps (e, 4, 4).
+        groups = [pos[f], pos[np.arange(n)][:, None], pos[self.flaps]]
+        bi = np.concatenate([np.repeat(g, g.shape[1], axis=1).ravel() for g in groups])
+        bj = np.concatenate([np.tile(g, (1, g.shape[1])).ravel() for g in groups])
+        ukeys, blk = np.unique(bi * n + bj, return_inverse=True)
+        blk = blk.ravel()
+        brow, bcol = ukeys // n, ukeys % n
+        bptr = np.searchsorted(brow, np.arange(n + 1))
+        deg = np.diff(bptr)
+        # dof row 3p+a holds, for each block (p, q) of block row p, the columns 3q, 3q+1, 3q+2.
+        start = 9 * bptr[:-1, None] + 3 * deg[:, None] * np.arange(3)  # (n, 3) first slot of each dof row
+        self.pat_indptr = np.r_[start.ravel(), 9 * bptr[-1]].astype(np.int32)
+        within = np.arange(len(ukeys)) - bptr[brow]  # rank of each block in its block row
+        self.pat_indices = np.empty(9 * len(ukeys), dtype=np.int32)
+        for x in range(3):
+            for y in range(3):
+                self.pat_indices[start[brow, x] + 3 * within + y] = 3 * bcol + y
+        # Slot of contribution (r, c) of an element's (3k x 3k) block: block of its vertex pair
+        # (r // 3, c // 3), then row coordinate x = r % 3 and column coordinate y = c % 3.
+        slots, o = [], 0
+        for g in groups:
+            k = g.shape[1]
+            b = blk[o:o + len(g) * k * k].reshape(len(g), k, 1, k, 1)
+            o += len(g) * k * k
+            b = np.broadcast_to(b, (len(g), k, 3, k, 3)).reshape(len(g), 9 * k * k)
+            x = np.repeat(np.arange(3 * k) % 3, 3 * k)
+            y = np.tile(np.arange(3 * k) % 3, 3 * k)
+            p = brow[b]
+            slots.append((9 * bptr[p] + 3 * deg[p] * x + 3 * (b - bptr[p]) + y).ravel())
+        self.pat_inv = np.concatenate(slots)
+        self.dof_pos = (3 * pos[:, None] + np.arange(3)).ravel()  # old dof -> new dof
+        self.nd = 3 * n
 
     # ------------------------------------------------------------------ energy
     def state(self, x: np.ndarray, prev: Optional[_State], fx: Optional[_Fixed]) -> _State:

@@ -111,7 +111,7 @@ def _dihedral(x: np.ndarray, flaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: float,
-                              chunk: int = 2048) -> sp.csr_matrix:
+                              chunk: int = 1 << 20) -> sp.csr_matrix:
     """Linear smoother reproducing every locally quadratic field (local quadratic regression).
 
     Row ``i`` gives the value at point ``i`` of the weighted least-squares
@@ -129,42 +129,78 @@ def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: f
     radius : float
         Window radius, mm.
     chunk : int
-        Points processed at a time (bounds the memory).
+        Neighbour pairs processed at a time (bounds the memory).
 
     Returns
     -------
     scipy.sparse.csr_matrix, shape (n, n)
+        With sorted column indices.
     """
     n = len(points)
     tree = cKDTree(points)
-    rows, cols, vals = [], [], []
+    # Every pair within the radius, the point itself included, as a canonical CSR pattern.
+    nbr = tree.sparse_distance_matrix(tree, radius, output_type="coo_matrix").tocsr()
+    nbr.sum_duplicates()
+    nbr.sort_indices()
+    indptr, cols = nbr.indptr, nbr.indices.astype(np.int64)
+    if np.any(np.diff(indptr) == 0) or not np.all(nbr.diagonal() == 0):
+        # sparse_distance_matrix keeps the zero self-distances; make sure every row has its point
+        nbr = (nbr + sp.identity(n, format="csr")).tocsr()
+        nbr.sort_indices()
+        indptr, cols = nbr.indptr, nbr.indices.astype(np.int64)
     # Tangent frames: the global axis least aligned with the normal, projected.
     ax = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
     t1 = ax - np.einsum("ij,ij->i", ax, normals)[:, None] * normals
     t1 /= np.linalg.norm(t1, axis=1)[:, None]
     t2 = np.cross(normals, t1)
-    for start in range(0, n, chunk):
-        idx = np.arange(start, min(n, start + chunk))
-        nb = tree.query_ball_point(points[idx], radius)
-        cnt = np.array([len(a) for a in nb], dtype=np.int64)
-        i = np.repeat(idx, cnt)
-        j = np.concatenate([np.asarray(a, dtype=np.int64) for a in nb])
-        d = points[j] - points[i]
-        a = np.einsum("ij,ij->i", d, t1[i]) / radius
-        b = np.einsum("ij,ij->i", d, t2[i]) / radius
-        wt = (1.0 - np.minimum(a * a + b * b, 1.0) ** 1.5) ** 3
-        X = np.stack([np.ones_like(a), a, b, a * a, a * b, b * b], axis=1)  # (pairs, 6)
-        loc = i - start
-        A = np.empty((len(idx), 6, 6))
-        for r in range(6):
-            for c in range(r, 6):
-                A[:, r, c] = A[:, c, r] = np.bincount(loc, wt * X[:, r] * X[:, c], len(idx))
+    c1 = np.einsum("ij,ij->i", points, t1)
+    c2 = np.einsum("ij,ij->i", points, t2)
+    vals = np.empty(len(cols))
+    # Rows in blocks of about `chunk` pairs.
+    bounds = np.searchsorted(indptr, np.arange(0, len(cols) + chunk, chunk), side="right") - 1
+    bounds = np.unique(np.r_[0, np.clip(bounds, 0, n), n])
+    for r0, r1 in zip(bounds[:-1], bounds[1:]):
+        p0, p1 = indptr[r0], indptr[r1]
+        cnt = np.diff(indptr[r0:r1 + 1])
+        i = np.repeat(np.arange(r0, r1), cnt)
+        j = cols[p0:p1]
+        pj = points[j]
+        a = np.einsum("ij,ij->i", pj, t1[i])
+        a -= c1[i]
+        a /= radius
+        b = np.einsum("ij,ij->i", pj, t2[i])
+        b -= c2[i]
+        b /= radius
+        q = np.minimum(a * a + b * b, 1.0)
+        q = 1.0 - q * np.sqrt(q)
+        wt = q * q * q
+        # The normal matrices need the 15 weighted moments a^p b^q, p + q <= 4, per row.
+        aa, ab, bb = a * a, a * b, b * b
+        W = sp.csr_matrix((wt, np.arange(p1 - p0), indptr[r0:r1 + 1] - p0), shape=(r1 - r0, p1 - p0))
+        mom = np.stack([W @ m for m in (np.ones_like(a), a, b, aa, ab, bb, aa * a, aa * b, a * bb, bb * b,
+                                        aa * aa, aa * ab, aa * bb, ab * bb, bb * bb)], axis=1)  # (rows, 15)
+        # X = (1, a, b, a^2, ab, b^2); A[r, c] = sum w X_r X_c is the moment of their product.
+        A = mom[:, _QUAD_MOMENTS]
         A += 1e-9 * np.eye(6)  # a few points or a straight row: still solvable
-        g = np.linalg.solve(A, np.broadcast_to(np.eye(6)[0], (len(idx), 6))[..., None])[..., 0]
-        rows.append(i)
-        cols.append(j)
-        vals.append(wt * np.einsum("pk,pk->p", X, g[loc]))
-    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n, n))
+        g = np.linalg.solve(A, np.broadcast_to(np.eye(6)[0], (r1 - r0, 6))[..., None])[..., 0]
+        li = i - r0
+        v = g[:, 0][li]
+        for k, m in ((1, a), (2, b), (3, aa), (4, ab), (5, bb)):
+            v += g[:, k][li] * m
+        vals[p0:p1] = wt * v
+    return sp.csr_matrix((vals, cols, indptr), shape=(n, n))
+
+
+# Index into the 15 moments (1, a, b, a2, ab, b2, a3, a2b, ab2, b3, a4, a3b, a2b2, ab3, b4) of
+# the product X_r X_c of the quadratic basis X = (1, a, b, a2, ab, b2).
+_QUAD_MOMENTS = np.array([
+    [0, 1, 2, 3, 4, 5],
+    [1, 3, 4, 6, 7, 8],
+    [2, 4, 5, 7, 8, 9],
+    [3, 6, 7, 10, 11, 12],
+    [4, 7, 8, 11, 12, 13],
+    [5, 8, 9, 12, 13, 14],
+])
 
 
 def _gm_energy(r: np.ndarray, s: float) -> np.ndarray:

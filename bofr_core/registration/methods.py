@@ -17,6 +17,9 @@ from .base import Parameter, Registrar
 #: Selection rules of :func:`bofr_core.search.select_member`.
 NEAREST_ORIGIN = "nearest-origin"   # paper Eq. 7: normalised (obj1, obj2, QoS), smallest norm
 SMALLEST_SECOND = "smallest-second"  # BOFR-1: smallest second objective
+# Eq. 7 with each axis's range floored at its criterion's resolution
+# (bofr_core.search.CRITERIA_RESOLUTION): differences below it are ties, not a trade-off.
+NEAREST_ORIGIN_RESOLVED = "nearest-origin-resolved"
 
 
 def _sheet(w: float) -> Registrar:
@@ -46,7 +49,7 @@ class Method:
     objectives : (str, str)
         The search's two objectives (criteria names).
     selection : str
-        :data:`NEAREST_ORIGIN` or :data:`SMALLEST_SECOND`.
+        :data:`NEAREST_ORIGIN`, :data:`NEAREST_ORIGIN_RESOLVED` or :data:`SMALLEST_SECOND`.
     default_evals : int
         Default black-box budget.
     block_size : int
@@ -57,6 +60,11 @@ class Method:
         Whether the CPD outlier weight ``w`` applies.
     factory : callable
         ``factory(w) -> Registrar``.
+    search_triangles : int or None
+        Coarse-to-fine: the search registers a copy of the scan simplified to
+        this many triangles, and the selected member is then registered once
+        more, from there, on the full registration mesh (None: the search
+        registers the full registration mesh).
     """
 
     name: str
@@ -69,17 +77,23 @@ class Method:
     model_search: bool
     uses_outlier_weight: bool
     factory: Callable[[float], Registrar]
+    search_triangles: Optional[int] = None
 
 
-# The sheet registrar's two parameters are well behaved: 20 evaluations select
-# the same member as 50 (case A1: stiffness 3e3, boundary 3.98). CPD evaluations
-# cost about 1 s each: with model searches off and blocks of 4 poll points both
-# cores work (case A1, 50 evaluations: 31-34 s instead of 48 s, same member).
+# The thin sheet's registration hardly depends on its two parameters inside
+# their bounds (issue 11: every member fits within 0.03 um of the others, only
+# the strain changes), so 8 evaluations, on the scan simplified to 4,000
+# triangles, are enough (more find members with a little less strain, not a
+# better inspection); the selected one is then registered again on the full
+# registration mesh (docs/registration-sheet.md). CPD
+# evaluations cost about 1 s each: with model searches off and blocks of 4 poll
+# points both cores work (case A1, 50 evaluations: 31-34 s instead of 48 s,
+# same member).
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("sheet", "Thin sheet (default)", "thin-sheet registrar (bending free, stretch penalised)",
-               ("hausdorff", "strain"), NEAREST_ORIGIN, 20, 2, True, False, _sheet),
+               ("fit", "strain"), NEAREST_ORIGIN_RESOLVED, 8, 2, True, False, _sheet, search_triangles=4000),
         Method("bofr2", "BOFR-2: nonrigid CPD, QoS selection",
                "BOFR-2: nonrigid CPD, objectives Hausdorff / strain, QoS selection",
                ("hausdorff", "strain"), NEAREST_ORIGIN, 50, 4, False, True, _cpd),

@@ -85,7 +85,8 @@ class SheetRegistrar:
         see :meth:`SheetModel.factor <._sheet_model.SheetModel.factor>` for its shape).
     initial_damping : float
         Damping of the first step of a warm start (a cold start, whose first
-        steps are large, starts 30 times higher).
+        steps are large, starts 30 times higher). 0.1 (1.0 until issue 11: a
+        cold start took 2-4 more iterations for the same answer, within 6 um).
     isotropic_damping : float
         Weight of the plain (per unit area) part of the damping relative to its
         mesh-scale bending part.
@@ -123,7 +124,7 @@ class SheetRegistrar:
         step_tol: float = 1e-3,
         energy_tol: float = 1e-5,
         damping: float = 1e-2,
-        initial_damping: float = 1.0,
+        initial_damping: float = 0.1,
         isotropic_damping: float = 1e-2,
         bending_length: Optional[float] = None,
         bending_spacings: float = 1.0,

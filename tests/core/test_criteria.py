@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from bofr_core.criteria import (
-    evaluate, hausdorff, per_vertex_strain, per_vertex_stretch, qos, strain, stretch,
+    evaluate, hausdorff, per_vertex_strain, per_vertex_stretch, qos, robust_fit, strain, stretch,
 )
 from bofr_core.mesh import Mesh
 from bofr_core.proximity import SurfaceQuery, closest_point_on_triangles
@@ -106,4 +106,22 @@ def test_evaluate_bundles_every_criterion():
     assert c.qos == pytest.approx(100.0)
     assert c.strain == pytest.approx(0.0, abs=1e-12)
     assert c.reg_to_cad.shape == (cad.n_vertices,)
-    assert set(c.scalars()) == {"hausdorff", "strain", "stretch", "qos"}
+    assert set(c.scalars()) == {"hausdorff", "strain", "stretch", "qos", "fit"}
+    assert c.fit == pytest.approx(0.1)  # every two-way distance is 0.1: no outlier, RMS 0.1
+
+
+def test_robust_fit_leaves_out_the_defects_and_hausdorff_does_not():
+    rng = np.random.default_rng(0)
+    cad = grid(41, 41)
+    v = cad.vertices.copy()
+    v[:, 2] += rng.normal(0.0, 0.01, len(v))  # noise, sigma 10 um
+    dent = np.linalg.norm(cad.vertices[:, :2] - cad.vertices[:, :2].mean(axis=0), axis=1) < 0.12 * np.ptp(
+        cad.vertices[:, 0])
+    v[dent, 2] += 0.4  # a 0.4 mm dent on ~4 % of the vertices
+    c = evaluate(cad, v, cad)
+    assert c.hausdorff > 0.4
+    # Without the dent the RMS of |N(0, 0.01)| is 0.01; the dent would make it ~0.08.
+    assert 0.008 < c.fit < 0.012
+    rms_all = float(np.sqrt(np.mean(np.r_[c.reg_to_cad, hausdorff(cad, cad, reg_vertices=v).cad_to_reg] ** 2)))
+    assert rms_all > 5 * c.fit
+    assert robust_fit(np.zeros(0), np.zeros(0)) != robust_fit(np.zeros(0), np.zeros(0))  # NaN when empty
