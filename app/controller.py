@@ -6,9 +6,10 @@ shown member) and the only place that starts and cancels work. Every core
 call runs on a :mod:`app.worker` thread; results come back as signals that
 the widgets subscribe to. The controller never touches a widget.
 
-The views never read the (mutable) :class:`~bofr_core.pipeline.Inspection`
-while a worker may be changing it: after each change the controller hands
-them an immutable :class:`MemberView` snapshot built on the GUI thread.
+Inspections are frozen (:class:`~bofr_core.pipeline.Inspection`): showing
+another member makes a new one on a worker thread
+(:func:`~bofr_core.pipeline.show_member`), which the controller adopts on the
+GUI thread and hands to the views (``memberChanged``).
 """
 from __future__ import annotations
 
@@ -21,17 +22,17 @@ from typing import Any, Callable, Optional
 
 from PySide6.QtCore import QObject, QSettings, Signal
 
-from bofr_core import pipeline
+from bofr_core import pipeline, session
+from bofr_core.data import demo_case
 from bofr_core.errors import Cancelled, InputError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import Progress
 
 from . import worker as workers
-from .results import EXPORTERS, MemberView, error_text, member_view, preload_core, recommended_of
+from .results import EXPORTERS, error_text, member_summary, preload_core
 
 ROLES = ("cad", "scan")
 MAX_RECENT = 8
-DEMO_DIR = Path(__file__).resolve().parents[1] / "resources" / "demo"
 
 
 @dataclass
@@ -66,7 +67,7 @@ class SessionController(QObject):
     evaluationAdded = Signal(object, object, object)  # evaluation dict, pareto indices, best index or None
     runEnded = Signal(str)  # "finished", "cancelled", "failed"
     inspectionReady = Signal(object)  # Inspection: a new one (run or reopened session)
-    memberChanged = Signal(object)  # MemberView
+    memberChanged = Signal(object)  # Inspection showing a new member
     recentChanged = Signal()
     saved = Signal(object)  # dict name -> path
     error = Signal(str, str)  # title, message
@@ -79,8 +80,6 @@ class SessionController(QObject):
         self.meshes: dict[str, Optional[Mesh]] = {r: None for r in ROLES}
         self.infos: dict[str, Any] = {r: None for r in ROLES}
         self.inspection: Optional[pipeline.Inspection] = None
-        self.recommended: Optional[int] = None
-        self.member: Optional[MemberView] = None
         self.run_state: Optional[RunState] = None
         self._run_worker: Optional[workers.Worker] = None
         self._tasks: dict[workers.Relay, workers.Worker] = {}
@@ -94,6 +93,11 @@ class SessionController(QObject):
     def busy(self) -> bool:
         """A worker is running."""
         return bool(self._tasks)
+
+    @property
+    def recommended(self) -> Optional[int]:
+        """The search's recommended member of the shown inspection (the core decides)."""
+        return None if self.inspection is None else self.inspection.recommended
 
     @property
     def running(self) -> bool:
@@ -111,8 +115,8 @@ class SessionController(QObject):
 
     @staticmethod
     def session_reopen_available() -> bool:
-        """The core can reopen a saved session (``pipeline.load_inspection``)."""
-        return hasattr(pipeline, "load_inspection")
+        """The core can reopen a saved session (``session.load_inspection``)."""
+        return hasattr(session, "load_inspection")
 
     # ------------------------------------------------------------------ tasks
     def _start(self, fn: Callable, *args: Any, on_success: Callable, on_failure: Optional[Callable] = None,
@@ -169,7 +173,7 @@ class SessionController(QObject):
             self.paths[role], self.meshes[role], self.infos[role] = p, mesh, info
             self.add_recent(p)
             if self.inspection is not None:  # it was computed from the previous input
-                self.inspection, self.member, self.recommended = None, None, None
+                self.inspection = None
                 self.inputCleared.emit()
             self.inputChanged.emit(role, mesh, info)
             self.status.emit(f"{role.upper()} {p.name}: {mesh.n_vertices} vertices, {mesh.n_faces} triangles")
@@ -182,10 +186,13 @@ class SessionController(QObject):
 
     def open_demo(self) -> None:
         """Open the bundled demo case (or a synthetic case A1 if it is missing)."""
-        cad, scan = DEMO_DIR / "cad.ply", DEMO_DIR / "scan.ply"
-        if cad.exists() and scan.exists():
-            self.open_input("cad", cad)
-            self.open_input("scan", scan)
+        try:
+            demo = demo_case()
+        except InputError:  # a partial install: fall back to generating the same case
+            demo = None
+        if demo is not None:
+            self.open_input("cad", demo / "cad.ply")
+            self.open_input("scan", demo / "scan.ply")
             return
         self.status.emit("the demo files are missing: generating synthetic case A1 ...")
 
@@ -307,16 +314,8 @@ class SessionController(QObject):
                 self.paths[role] = Path(info.path) if info.path and Path(info.path).exists() else None
                 self.inputChanged.emit(role, mesh, info)
         self.inspection = insp
-        self.recommended = recommended_of(insp)
         self.inspectionReady.emit(insp)
-        self._emit_member()
-
-    def _emit_member(self) -> None:
-        insp = self.inspection
-        if insp is None or insp.selected is None:
-            return
-        self.member = member_view(insp, self.recommended)
-        self.memberChanged.emit(self.member)
+        self.memberChanged.emit(insp)
 
     def select_member(self, index: int) -> None:
         """Show evaluation ``index`` (recomputes its defects in a worker)."""
@@ -335,14 +334,18 @@ class SessionController(QObject):
         self._member_busy = True
         self.status.emit(f"showing evaluation {index} ...")
 
-        def ok(_: Any) -> None:
+        def ok(shown: pipeline.Inspection) -> None:
             self._member_busy = False
-            self._emit_member()
+            if self.inspection is not insp:  # replaced meanwhile (a new input): drop it
+                self._pending_member = None
+                return
+            self.inspection = shown
+            self.memberChanged.emit(shown)
             nxt, self._pending_member = self._pending_member, None
-            if nxt is not None and nxt != insp.selected:
+            if nxt is not None and nxt != shown.selected:
                 self.select_member(nxt)
             else:
-                self.status.emit(self.member.summary if self.member else "")
+                self.status.emit(member_summary(shown))
 
         def bad(exc: BaseException) -> None:
             self._member_busy = False
@@ -377,13 +380,13 @@ class SessionController(QObject):
             self.status.emit(f"session saved to {folder}")
             self.saved.emit(paths)
 
-        self._start(pipeline.write_outputs, insp, Path(folder), on_success=ok)
+        self._start(session.write_outputs, insp, Path(folder), on_success=ok)
 
     def open_session(self, folder: str | Path) -> None:
         """Reopen a saved session without recomputing the search."""
         if not self.session_reopen_available():
             self.error.emit("Open session", "this version of the core cannot reopen sessions "
-                                            "(bofr_core.pipeline.load_inspection is missing)")
+                                            "(bofr_core.session.load_inspection is missing)")
             return
         if self.busy:
             self.error.emit("BOFR Inspect", "wait for the current computation to finish")
@@ -399,7 +402,7 @@ class SessionController(QObject):
         def bad(exc: BaseException) -> None:
             self.error.emit("Cannot open the session", error_text(exc))
 
-        self._start(pipeline.load_inspection, folder, on_success=ok, on_failure=bad)
+        self._start(session.load_inspection, folder, on_success=ok, on_failure=bad)
 
     def export(self, kind: str, path: str | Path) -> None:
         """Write ``kind`` (``"registered"``: PLY with per-vertex results or STL;

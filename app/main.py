@@ -7,7 +7,10 @@ optionally opens inputs, runs an inspection and saves screenshots (for the
 README and for smoke tests under Xvfb)::
 
     bofr-gui [CAD SCAN] [--demo] [--run] [--evals N] [--method M]
-             [--screenshot window.png] [--quit]
+             [--screenshot window.png] [--quit] [--version]
+
+With ``--run --quit`` the exit code says how the run ended (0 finished, 1
+failed or cancelled), which the packaging check uses on the frozen bundle.
 """
 from __future__ import annotations
 
@@ -17,10 +20,14 @@ from typing import Optional, Sequence
 
 ORGANIZATION = "BOFR"
 APPLICATION = "BOFR Inspect"
+EXIT_NO_QT = 2
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from bofr_core import __version__
+
     p = argparse.ArgumentParser(prog="bofr-gui", description="BOFR Inspect desktop application")
+    p.add_argument("--version", action="version", version=f"bofr-gui {__version__}")
     p.add_argument("cad", nargs="?", help="nominal CAD mesh to open")
     p.add_argument("scan", nargs="?", help="free-state scan mesh to open")
     p.add_argument("--demo", action="store_true", help="open the bundled demo case")
@@ -28,20 +35,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--evals", type=int, help="evaluation budget of that run (default: the remembered setting)")
     p.add_argument("--method", help="method of that run (sheet, bofr2, bofr1)")
     p.add_argument("--screenshot", metavar="PNG", help="after the run, save a picture of the whole window")
-    p.add_argument("--quit", action="store_true", help="quit after the run (and the screenshot)")
+    p.add_argument("--quit", action="store_true",
+                   help="quit after the run (and the screenshot); the exit code is 1 unless the run finished")
     return p
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
     """Start the application; returns the exit code."""
     args = build_parser().parse_args(sys.argv[1:] if argv is None else argv)
-    from PySide6.QtWidgets import QApplication
+    try:
+        from PySide6.QtWidgets import QApplication
+    except ImportError as exc:  # a core-only install
+        print(f"bofr-gui: the desktop application needs PySide6 ({exc}): install the gui extra, "
+              "pip install 'bofr-inspect[gui]'", file=sys.stderr)
+        return EXIT_NO_QT
 
+    from bofr_core import __version__
+
+    from .icons import app_icon
     from .main_window import MainWindow
 
     app = QApplication.instance() or QApplication([sys.argv[0]])
     app.setOrganizationName(ORGANIZATION)
     app.setApplicationName(APPLICATION)
+    app.setApplicationVersion(__version__)
+    app.setDesktopFileName("bofr-inspect")  # matches packaging/bofr-inspect.desktop (Wayland, task bars)
+    app.setWindowIcon(app_icon())  # every window, the task bar and the About box
     win = MainWindow()
     win.show()
     if args.demo:
@@ -49,10 +68,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     elif args.cad and args.scan:
         win.controller.open_input("cad", args.cad)
         win.controller.open_input("scan", args.scan)
+    ended: dict[str, str] = {}
     if args.run or args.screenshot or args.quit:
-        _script(app, win, args)
+        _script(app, win, args, ended)
     code = int(app.exec())
     dispose()
+    if code == 0 and args.run and args.quit and ended.get("status") != "finished":
+        print(f"bofr-gui: the run ended {ended.get('status', 'never')}", file=sys.stderr)
+        code = 1
     return code
 
 
@@ -68,8 +91,9 @@ def dispose() -> None:
     gc.collect()
 
 
-def _script(app, win, args: argparse.Namespace) -> None:
-    """Run once both inputs are in, then screenshot and quit as asked."""
+def _script(app, win, args: argparse.Namespace, ended: dict[str, str]) -> None:
+    """Run once both inputs are in, then screenshot and quit as asked; the run's
+    final status goes into ``ended["status"]``."""
     from PySide6.QtCore import QTimer
 
     c = win.controller
@@ -88,6 +112,8 @@ def _script(app, win, args: argparse.Namespace) -> None:
         win.run()
 
     def finish(status: str) -> None:
+        ended["status"] = status
+
         def shoot() -> None:
             if args.screenshot:
                 win.grab().save(args.screenshot)

@@ -5,8 +5,12 @@ Layout, menus, toolbar, docks and the wiring between the controller's
 signals and the widgets. No algorithm and no state beyond what Qt needs: the
 session lives in :class:`app.controller.SessionController`.
 
-Central: the 3D view. Left dock: inputs, run, settings. Right dock: the live
-Pareto front. Bottom dock: the defects table.
+Central: the 3D view. Left dock: inputs, run, settings. Right docks: the
+colour scale editor and the live Pareto front. Bottom docks (tabs): the
+defects table, the probe readout with the callouts, the cross-sections. The
+inspector's tools (scale, callouts, sections) live in
+:class:`app.annotations.AnnotationsModel` and go into the inspection's
+settings when the session is saved or exported.
 """
 from __future__ import annotations
 
@@ -19,12 +23,18 @@ from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBo
                                QVBoxLayout, QWidget)
 
 from bofr_core import __version__
+from bofr_core.pipeline import Inspection
 
+from .annotations import AnnotationsModel
+from .callouts_panel import CalloutsPanel
 from .controller import SessionController
 from .defects_table import DefectsTable
 from .inputs_panel import InputsPanel, RunPanel, dropped_paths
 from .pareto_plot import ParetoPlot
+from .results import member_summary
+from .scale_editor import ScaleEditor
 from .scene_view import SceneView
+from .section_view import SectionsPanel
 from .settings_panel import SettingsPanel
 
 MESH_FILTER = "Meshes (*.stl *.ply *.off *.obj *.vtk *.vtp);;All files (*)"
@@ -82,17 +92,29 @@ class MainWindow(QMainWindow):
         scroll.setMinimumWidth(left.minimumSizeHint().width() + scroll.verticalScrollBar().sizeHint().width() + 6)
         self.pareto = ParetoPlot()
         self.defects = DefectsTable()
+        self.annotations = AnnotationsModel(self)
+        self.scale_editor = ScaleEditor()
+        self.callouts = CalloutsPanel()
+        self.sections = SectionsPanel()
+        self._load_annotations = False
         self.docks = {
             "inspection": self._dock("Inspection", scroll, Qt.DockWidgetArea.LeftDockWidgetArea),
+            "scale": self._dock("Colour scale", self.scale_editor, Qt.DockWidgetArea.RightDockWidgetArea),
             "pareto": self._dock("Pareto front", self.pareto, Qt.DockWidgetArea.RightDockWidgetArea),
             "defects": self._dock("Defects", self.defects, Qt.DockWidgetArea.BottomDockWidgetArea),
+            "callouts": self._dock("Probe and callouts", self.callouts, Qt.DockWidgetArea.BottomDockWidgetArea),
+            "sections": self._dock("Sections", self.sections, Qt.DockWidgetArea.BottomDockWidgetArea),
         }
+        self.tabifyDockWidget(self.docks["defects"], self.docks["callouts"])
+        self.tabifyDockWidget(self.docks["callouts"], self.docks["sections"])
+        self.docks["defects"].raise_()
         self._make_actions()
         self._make_menus()
         self._wire()
         self.resize(1500, 950)
         self.resizeDocks([self.docks["inspection"], self.docks["pareto"]], [370, 440], Qt.Orientation.Horizontal)
         self.resizeDocks([self.docks["defects"]], [230], Qt.Orientation.Vertical)
+        self.resizeDocks([self.docks["scale"], self.docks["pareto"]], [170, 520], Qt.Orientation.Vertical)
         geo = self.store.value("window/geometry")
         if geo is not None:
             self.restoreGeometry(geo)
@@ -151,6 +173,7 @@ class MainWindow(QMainWindow):
             "defaults": self._action("Reset settings to defaults", self.settings_panel.reset_defaults),
             "top": self._action("Top view", self.scene.view_top, "Ctrl+1"),
             "iso": self._action("Isometric view", self.scene.view_iso, "Ctrl+2"),
+            "front": self._action("Front view", self.scene.view_front, "Ctrl+3"),
             "reset_camera": self._action("Reset camera", self.scene.reset_camera, "Ctrl+0"),
             "demo": self._action("Open &demo case", c.open_demo, None, "Open the bundled demo CAD and SCAN"),
             "about": self._action("About BOFR Inspect", self.about),
@@ -160,7 +183,7 @@ class MainWindow(QMainWindow):
                                                      "this version")
         if not c.session_reopen_available():
             self.actions["open_session"].setToolTip("This core cannot reopen sessions yet "
-                                                    "(bofr_core.pipeline.load_inspection is missing)")
+                                                    "(bofr_core.session.load_inspection is missing)")
 
     def _make_menus(self) -> None:
         a, mb = self.actions, self.menuBar()
@@ -180,7 +203,7 @@ class MainWindow(QMainWindow):
         for k in ("run", "cancel", "accept", "defaults"):
             r.addAction(a[k])
         v = mb.addMenu("&View")
-        for k in ("top", "iso", "reset_camera"):
+        for k in ("top", "front", "iso", "reset_camera"):
             v.addAction(a[k])
         v.addSeparator()
         for d in self.docks.values():
@@ -226,6 +249,51 @@ class MainWindow(QMainWindow):
         for box in self.inputs.boxes.values():
             box.openRequested.connect(self.ask_open)
             box.fileDropped.connect(lambda role, p: self.controller.open_input(role, p))
+        self._wire_annotations()
+
+    def _wire_annotations(self) -> None:
+        m, sc = self.annotations, self.scene
+        m.scaleChanged.connect(lambda scale: sc.set_scale(scale))
+        m.scaleChanged.connect(self.scale_editor.show_scale)
+        m.scaleChanged.connect(self.sections.set_scale)
+        m.probeChanged.connect(sc.show_probe)
+        m.probeChanged.connect(self.callouts.show_probe)
+        m.calloutsChanged.connect(sc.show_callouts)
+        m.calloutsChanged.connect(self.callouts.set_callouts)
+        m.sectionsChanged.connect(sc.show_sections)
+        m.sectionsChanged.connect(self.sections.set_sections)
+        m.error.connect(lambda text: self.statusBar().showMessage(text))
+        self.scale_editor.specChanged.connect(m.set_scale_spec)
+        self.scale_editor.resetRequested.connect(m.reset_scale)
+        sc.pointPicked.connect(self._probe)
+        sc.sectionPicked.connect(self._section_picked)
+        sc.pickModeChanged.connect(self._pick_mode_changed)
+        sc.distanceMeasured.connect(lambda d, p1, p2: self.statusBar().showMessage(
+            f"distance {d:.3f} mm from ({', '.join(f'{c:.2f}' for c in p1)}) to ({', '.join(f'{c:.2f}' for c in p2)})"))
+        self.callouts.addRequested.connect(m.add_callout)
+        self.callouts.renamed.connect(m.rename_callout)
+        self.callouts.deleteRequested.connect(m.delete_callout)
+        self.sections.addRequested.connect(self._add_section)
+        self.sections.deleteRequested.connect(m.delete_section)
+        self.sections.pickRequested.connect(lambda on: sc.set_pick_mode("section" if on else "probe"))
+
+    def _probe(self, point) -> None:
+        if self.annotations.probe_at(point) is not None:
+            self.docks["callouts"].raise_()
+
+    def _add_section(self, spec) -> None:
+        if self.annotations.add_section(spec) is not None:
+            self.docks["sections"].raise_()
+
+    def _section_picked(self, p1, p2) -> None:
+        self.scene.set_pick_mode("probe")
+        self._add_section({"p1": list(p1), "p2": list(p2)})
+
+    def _pick_mode_changed(self, mode: str) -> None:
+        b = self.sections.pick
+        b.blockSignals(True)
+        b.setChecked(mode == "section")
+        b.blockSignals(False)
 
     def _on_input(self, role: str, mesh, info) -> None:
         self.inputs.boxes[role].show_input(mesh, info)
@@ -233,6 +301,7 @@ class MainWindow(QMainWindow):
         self._update_actions()
 
     def _on_cleared(self) -> None:
+        self.annotations.clear()
         self.scene.clear_member()
         self.defects.clear()
         self.pareto.start(self.settings_panel.current_method())
@@ -245,19 +314,25 @@ class MainWindow(QMainWindow):
         self.defects.clear()
         self._update_actions()
 
-    def _on_inspection(self, insp) -> None:
+    def _on_inspection(self, insp: Inspection) -> None:
         s = insp.search
         self.pareto.set_result([e.to_dict() for e in s.evaluations], s.pareto, insp.selected,
                                self.controller.recommended, insp.settings.method,
                                [p["name"] for p in getattr(s, "parameters", None) or [] if "name" in p])
         self.setWindowTitle(f"{TITLE} - {insp.scan_info.name} against {insp.cad_info.name}")
+        self._load_annotations = True
         self._update_actions()
 
-    def _on_member(self, mv) -> None:
-        self.scene.show_member(mv)
-        self.defects.set_report(mv.defects, mv.tolerance)
-        self.pareto.set_selected(mv.index)
-        self.statusBar().showMessage(mv.summary)
+    def _on_member(self, insp: Inspection) -> None:
+        # the scale first, so the map is drawn once, on it; a new inspection brings its saved requests
+        self.annotations.set_inspection(insp, load=self._load_annotations)
+        if self._load_annotations:
+            self.scale_editor.set_spec(self.annotations.scale_spec)
+        self._load_annotations = False
+        self.scene.show_member(insp)
+        self.defects.set_report(insp.defects.to_dict(), float(insp.settings.tolerance))
+        self.pareto.set_selected(insp.selected)
+        self.statusBar().showMessage(member_summary(insp))
         self._update_actions()
 
     def _update_actions(self) -> None:
@@ -311,7 +386,24 @@ class MainWindow(QMainWindow):
         d = QFileDialog.getExistingDirectory(self, "Save the inspection session to a folder", self._last_dir())
         if d:
             self._remember_dir(d)
-            self.controller.save_session(d)
+            self.save_session(d)
+
+    def _sync_annotations(self) -> None:
+        """Put the scale, callouts and sections into the shown inspection's
+        settings, so that result.json, the report and the session keep them."""
+        c = self.controller
+        if c.inspection is not None and not c.busy:
+            c.inspection = self.annotations.annotated(c.inspection)
+
+    def save_session(self, folder) -> None:
+        """Save the session with its annotations."""
+        self._sync_annotations()
+        self.controller.save_session(folder)
+
+    def export(self, kind: str, path) -> None:
+        """Export (``registered``, ``result``, ``report``) with the annotations."""
+        self._sync_annotations()
+        self.controller.export(kind, path)
 
     def ask_export_mesh(self) -> None:
         p, _ = QFileDialog.getSaveFileName(self, "Export the registered scan", str(Path(self._last_dir()) /
@@ -323,12 +415,12 @@ class MainWindow(QMainWindow):
         p, _ = QFileDialog.getSaveFileName(self, "Export result.json", str(Path(self._last_dir()) / "result.json"),
                                            "JSON (*.json)")
         if p:
-            self.controller.export("result", p)
+            self.export("result", p)
 
     def ask_export_report(self) -> None:
         d = QFileDialog.getExistingDirectory(self, "Write the report to a folder", self._last_dir())
         if d:
-            self.controller.export("report", d)
+            self.export("report", d)
 
     def ask_screenshot(self) -> None:
         p, _ = QFileDialog.getSaveFileName(self, "Save the 3D view", str(Path(self._last_dir()) / "view.png"),

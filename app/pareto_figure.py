@@ -19,9 +19,10 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import LogFormatter, NullFormatter, ScalarFormatter
 from PySide6.QtGui import QImage
 
-LABELS = {"hausdorff": "Hausdorff distance (mm)", "strain": "strain (-)", "stretch": "stretch (mm)"}
+LABELS = {"hausdorff": "Hausdorff distance (mm)", "strain": "strain (-)", "stretch": "stretch (mm)",
+          "fit": "robust fit distance (mm)"}
 #: Keys of an evaluation record that are not registrar parameters.
-RECORD_KEYS = frozenset({"index", "hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds",
+RECORD_KEYS = frozenset({"index", "hausdorff", "strain", "stretch", "qos", "fit", "max_vertex_strain", "seconds",
                          "iterations", "ok", "error", "feasible", "warm_start_from", "params"})
 
 
@@ -148,7 +149,7 @@ class ParetoFigure:
             marker.set_data([p[0]] if p else [], [p[1]] if p else [])
         self.rec.set_label("recommended so far" if s.provisional else "recommended")
         allxy = np.vstack([gxy, bxy])
-        self._autoscale(allxy)
+        self._autoscale(allxy, s.objectives)
         handles = [a for a in (self.front, self.rec, self.sel, self.bad) if len(a.get_xdata())]
         legend = ax.get_legend()
         if legend is not None:
@@ -164,9 +165,12 @@ class ParetoFigure:
         disp = ax.transData.transform(allxy) if len(allxy) else np.empty((0, 2))
         return Frame(img, good + bad, np.asarray(disp, dtype=float), h, ratio, s)
 
-    def _autoscale(self, xy: np.ndarray) -> None:
+    def _autoscale(self, xy: np.ndarray, objectives: Sequence[str] = ()) -> None:
         if not len(xy):
             return
+        from bofr_core.search import CRITERIA_RESOLUTION  # spans below it are one value, not a trade-off
+
+        floor = [CRITERIA_RESOLUTION.get(o, 0.0) for o in objectives] + [0.0, 0.0]
         # Plain-text tick labels: matplotlib's default mathtext labels ("10^{-5}", "x10^-4")
         # go through pyparsing, hundreds of ms of pure Python per new label.
         for k, (axis, set_scale, set_lim) in enumerate(((self.ax.xaxis, self.ax.set_xscale, self.ax.set_xlim),
@@ -179,6 +183,8 @@ class ParetoFigure:
                 axis.set_major_formatter(LogFormatter(labelOnlyBase=True))
                 axis.set_minor_formatter(NullFormatter())
             else:
+                if hi - lo < floor[k]:
+                    lo, hi = 0.5 * (lo + hi) - 0.5 * floor[k], 0.5 * (lo + hi) + 0.5 * floor[k]
                 pad = (hi - lo) * 0.08 or max(abs(hi) * 0.1, 1e-9)
                 set_lim(lo - pad, hi + pad)
                 fmt = ScalarFormatter(useMathText=False)

@@ -3,14 +3,20 @@
 
 Wraps a pyvistaqt :class:`~pyvistaqt.QtInteractor` (has-a, not is-a): the CAD,
 the free-state SCAN and the registered SCAN, each toggled; the registered scan
-coloured by signed deviation (a diverging scale in mm banded by the tolerance,
-green within +/- tolerance/2 as CAI tools show it) or by strain, with a scalar
-bar; the Grubbs defect regions outlined and labelled; hole position
-deviations labelled; top / iso / reset views; PNG screenshots.
+coloured by signed deviation on the core's
+:class:`~bofr_core.measure.colour_scale.ColourScale` (the report's lookup
+table recipe, so a deviation has the same colour on screen and on paper) or
+by strain, with a scalar bar; the Grubbs defect regions outlined and
+labelled; hole position deviations labelled; the probed point, the numbered
+callouts and the section planes; the scan vertices left out of the
+inspection (grey) and those excluded by hand, chosen with a box
+(:mod:`app.scene_exclusion`); top / front / iso / fit views; PNG screenshots.
+A click (press and release without a drag) on the part emits
+:attr:`SceneView.pointPicked`, or collects the two points of a section.
 
 Meshes arrive as core :class:`~bofr_core.mesh.Mesh` objects and results as
-:class:`app.controller.MemberView` snapshots; the view renders once per
-change (no rendering while a search streams evaluations in).
+frozen core :class:`~bofr_core.pipeline.Inspection` objects; the view renders
+once per change (no rendering while a search streams evaluations in).
 """
 from __future__ import annotations
 
@@ -19,23 +25,24 @@ from typing import Optional, Sequence
 
 import numpy as np
 import pyvista as pv
-from matplotlib.colors import ListedColormap
 from pyvistaqt import QtInteractor
-from PySide6.QtCore import QTimer
-from PySide6.QtWidgets import QCheckBox, QComboBox, QHBoxLayout, QPushButton, QVBoxLayout, QWidget
+from PySide6.QtCore import QTimer, Signal
+from PySide6.QtWidgets import QCheckBox, QComboBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
 
+from bofr_core.measure.colour_scale import ColourScale, fill_lookup_table, tolerance_scale
 from bofr_core.mesh import Mesh
+from bofr_core.pipeline import Inspection
 
-#: Colours of the deviation bands, from most negative to most positive; the
-#: middle four bands (|d| <= tolerance/2) are green.
-DEVIATION_BANDS = ("#08306b", "#2171b5", "#6baed6", "#9ecae1",
-                   "#2ca02c", "#2ca02c", "#2ca02c", "#2ca02c",
-                   "#ffe135", "#fdae61", "#f46d43", "#d7191c")
-ABOVE_COLOR, BELOW_COLOR = "#c51b7d", "#3f007d"
+from .scene_exclusion import BoxSelector, ExclusionLayer
+from .scene_overlays import (HINTS, display_position, draw_callouts, draw_holes, draw_measure, draw_probe,
+                             draw_regions, draw_sections, mapped_colours, pick_point)
+
 COLOR_MODES = ("deviation", "strain", "plain")
 CAD_COLOR, SCAN_COLOR, REG_COLOR = "#b0b7c0", "#e8a33d", "#d8d8d8"
 CAD_EDGE_COLOR = "#303840"
-REGION_COLOR = "#e7298a"
+#: Largest mouse travel between press and release of a click (a probe), pixels.
+CLICK_PX = 4
+TWO_POINT_MODES = ("section", "measure")
 #: MSAA samples of the render window: pyvista's default 8 costs 2-4x per frame with
 #: software OpenGL (llvmpipe: remote desktops, VMs, Xvfb); FXAA smooths edges instead.
 MULTI_SAMPLES = 0
@@ -48,18 +55,19 @@ def to_polydata(mesh: Mesh) -> pv.PolyData:
     return pv.PolyData.from_regular_faces(np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces))
 
 
-def deviation_scale(tolerance: float) -> tuple[ListedColormap, tuple[float, float]]:
-    """Banded diverging colour map and its range for a profile tolerance (mm).
-
-    Twelve bands of ``tolerance / 4`` over ``[-1.5 tol, +1.5 tol]``; values
-    beyond get the over/under colours.
-    """
-    tol = float(tolerance)
-    return ListedColormap(DEVIATION_BANDS, name="bofr_deviation"), (-1.5 * tol, 1.5 * tol)
+def deviation_lut(scale: ColourScale) -> pv.LookupTable:
+    """The lookup table of a colour scale (the core's recipe, as the report's)."""
+    return fill_lookup_table(pv.LookupTable(), scale)
 
 
 class SceneView(QWidget):
     """The 3D view with its small tool row."""
+
+    pointPicked = Signal(object)  # ndarray (3,): a click on the part, CAD frame, mm
+    sectionPicked = Signal(object, object)  # the two points of a section plane
+    distanceMeasured = Signal(float, object, object)  # mm, the two points
+    boxSelected = Signal(object, bool)  # input vertex indices in a dragged box, give back (Ctrl)
+    pickModeChanged = Signal(str)
 
     def __init__(self, parent: Optional[QWidget] = None) -> None:
         super().__init__(parent)
@@ -105,21 +113,48 @@ class SceneView(QWidget):
         self.buttons = {}
         for key, text, tip, slot in (
             ("top", "Top", "View from above (along -Z)", self.view_top),
+            ("front", "Front", "View from the front (along +Y)", self.view_front),
             ("iso", "Iso", "Isometric view", self.view_iso),
-            ("reset", "Reset", "Fit every shown mesh in the view", self.reset_camera),
+            ("reset", "Fit", "Fit every shown mesh in the view", self.reset_camera),
         ):
             b = QPushButton(text)
             b.setToolTip(tip)
             b.clicked.connect(slot)
             row.addWidget(b)
             self.buttons[key] = b
+        self.measure = QPushButton("Measure")
+        self.measure.setCheckable(True)
+        self.measure.setToolTip("Measure the distance between two points clicked on the part")
+        self.measure.toggled.connect(lambda on: self.set_pick_mode("measure" if on else "probe"))
+        row.addWidget(self.measure)
+        self.exclude = QPushButton("Exclude")
+        self.exclude.setCheckable(True)
+        self.exclude.setToolTip("Exclude scan vertices by hand: drag a box over the part (Ctrl+drag gives them "
+                                "back); run the inspection again to apply")
+        self.exclude.toggled.connect(lambda on: self.set_pick_mode("exclude" if on else "probe"))
+        row.addWidget(self.exclude)
+        self.hint = QLabel(HINTS["probe"])
+        self.hint.setStyleSheet("color: #444; padding: 1px 4px;")
+        self.hint.setToolTip("What a click on the 3D view does now")
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
         lay.addLayout(row)
+        lay.addWidget(self.hint)
         lay.addWidget(self.plotter, 1)
 
+        self.scale: ColourScale = tolerance_scale(1.0)
+        self.pick_mode = "probe"
+        self._section_first: Optional[np.ndarray] = None
+        self._press: Optional[tuple[int, int]] = None
+        # pyvista puts the release observer on the interactor style: VTK's
+        # interactor swallows release events (pyvista issue 4976)
+        self.plotter.iren.add_observer("LeftButtonPressEvent", self._on_press)
+        self.plotter.iren.add_observer("LeftButtonReleaseEvent", self._on_release)
+        self.exclusion = ExclusionLayer(self.plotter)  # excluded vertices (grey) and those selected by hand
+        self.box = BoxSelector(self.plotter)
+        self.box.selected.connect(self._on_box)
         self.meshes: dict[str, Optional[pv.PolyData]] = {"cad": None, "scan": None, "registered": None}
-        self.member = None  # MemberView
+        self.member: Optional[Inspection] = None  # the inspection whose member is shown
         self._camera_set = False
         self.render_count = 0
 
@@ -145,6 +180,10 @@ class SceneView(QWidget):
             else:
                 self.plotter.add_mesh(poly, name="scan", color=SCAN_COLOR, opacity=0.85, smooth_shading=True,
                                       render=False, reset_camera=False)
+        if name == "scan":
+            self.exclusion.set_scan(mesh)
+            if self.member is None:
+                self.exclusion.set_member(None)
         self._apply_visibility(render=False)
         if not self._camera_set and mesh is not None:
             self.view_iso()
@@ -156,13 +195,15 @@ class SceneView(QWidget):
         """Forget the registered scan and its defects."""
         self.member = None
         self.meshes["registered"] = None
-        self._remove("registered", "regions", "holes_pass", "holes_fail", "regions_labels", "focus")
+        self._remove("registered", "regions", "holes_pass", "holes_fail", "regions_labels", "focus", "probe",
+                     "callouts", "sections", "sections_labels", "measure", "measure_labels")
+        self.exclusion.set_member(None)
         self._clear_scalar_bars()
         self.render()
 
     # ------------------------------------------------------------------ member
-    def show_member(self, member) -> None:
-        """Show a :class:`~app.controller.MemberView`: its registered scan, its
+    def show_member(self, member: Inspection) -> None:
+        """Show the shown member of an inspection: its registered scan, its
         colour map and its defects; the free scan becomes the aligned one.
 
         Switching members of one inspection updates the registered actor's
@@ -175,10 +216,12 @@ class SceneView(QWidget):
                                   smooth_shading=True, render=False, reset_camera=False)
         if not self._update_in_place(prev, member):
             poly = to_polydata(member.registered)
-            poly.point_data["deviation"] = np.asarray(member.deviation, dtype=float)
-            poly.point_data["strain"] = np.asarray(member.strain, dtype=float)
+            poly.point_data["deviation"] = np.asarray(member.defects.deviation, dtype=float)
+            poly.point_data["strain"] = np.asarray(member.criteria.vertex_strain, dtype=float)
             self.meshes["registered"] = poly
             self._draw_registered(render=False)
+        self.exclusion.color = self.scale.excluded
+        self.exclusion.set_member(member)
         self._draw_defects(render=False)
         self._apply_visibility(render=False)
         if not self._camera_set:
@@ -187,22 +230,24 @@ class SceneView(QWidget):
         else:
             self.render()
 
-    def _update_in_place(self, prev, member) -> bool:
+    def _update_in_place(self, prev: Optional[Inspection], member: Inspection) -> bool:
         """Write the new member's vertices and arrays into the shown mesh (the
         source of the actor's smooth-shading pipeline, which re-runs on render)."""
         poly = self.meshes["registered"]
         if (poly is None or prev is None or "registered" not in self.plotter.actors
-                or prev.tolerance != member.tolerance or poly.n_points != member.registered.n_vertices
+                or prev.settings.tolerance != member.settings.tolerance
+                or poly.n_points != member.registered.n_vertices
                 or prev.registered.faces is not member.registered.faces
                 and not np.array_equal(prev.registered.faces, member.registered.faces)):
             return False
         poly.points = np.asarray(member.registered.vertices, dtype=float)
-        for name, arr in (("deviation", member.deviation), ("strain", member.strain)):
+        strain = member.criteria.vertex_strain
+        for name, arr in (("deviation", member.defects.deviation), ("strain", strain)):
             poly.point_data[name][:] = np.asarray(arr, dtype=float)
             poly.GetPointData().GetArray(name).Modified()
         poly.Modified()
         if self.current_mode() == "strain":
-            self.plotter.actors["registered"].mapper.scalar_range = self._strain_range(member.strain)
+            self.plotter.actors["registered"].mapper.scalar_range = self._strain_range(strain)
         return True
 
     @staticmethod
@@ -241,14 +286,16 @@ class SceneView(QWidget):
         mode = self.current_mode()
         common = dict(name="registered", smooth_shading=True, render=False, reset_camera=False)
         if mode == "deviation":
-            cmap, clim = deviation_scale(m.tolerance)
+            sc = self.scale
+            # scalars interpolated before the table: crisp band edges, as in the report
             self.plotter.add_mesh(
-                poly, scalars="deviation", cmap=cmap, clim=clim, n_colors=len(DEVIATION_BANDS),
-                above_color=ABOVE_COLOR, below_color=BELOW_COLOR, interpolate_before_map=False,
-                scalar_bar_args={"title": "Deviation (mm)", "n_labels": 7, "fmt": "%+.2f", **BAR}, **common)
+                poly, scalars="deviation", cmap=deviation_lut(sc), clim=(sc.low, sc.high),
+                interpolate_before_map=True,
+                scalar_bar_args={"title": "Deviation (mm)", "n_labels": sc.label_count(), "fmt": sc.label_format(),
+                                 **BAR}, **common)
         elif mode == "strain":
             self.plotter.add_mesh(
-                poly, scalars="strain", cmap="inferno", clim=self._strain_range(m.strain),
+                poly, scalars="strain", cmap="inferno", clim=self._strain_range(m.criteria.vertex_strain),
                 scalar_bar_args={"title": "Strain", "n_labels": 5, "fmt": "%.1e", **BAR}, **common)
         else:
             self.plotter.add_mesh(poly, color=REG_COLOR, show_scalar_bar=False, **common)
@@ -260,45 +307,111 @@ class SceneView(QWidget):
         self._remove("regions", "regions_labels", "holes_pass", "holes_fail")
         m, poly = self.member, self.meshes["registered"]
         if m is not None and poly is not None and self.show_defects.isChecked() and self.show_reg.isChecked():
-            self._draw_regions(m, poly)
-            self._draw_holes(m)
+            draw_regions(self.plotter, m, poly)
+            draw_holes(self.plotter, m)
         if render:
             self.render()
 
-    def _draw_regions(self, m, poly: pv.PolyData) -> None:
-        rid = np.asarray(m.region_id)
-        faces = np.asarray(m.registered.faces)
-        inside = (rid[faces] >= 0).all(axis=1)  # region ids start at 0; -1 is no region
-        if inside.any():
-            sub = pv.PolyData.from_regular_faces(np.asarray(m.registered.vertices), faces[inside])
-            edges = sub.extract_feature_edges(boundary_edges=True, feature_edges=False, manifold_edges=False,
-                                              non_manifold_edges=False)
-            if edges.n_points:
-                self.plotter.add_mesh(edges, name="regions", color=REGION_COLOR, line_width=3,
-                                      render_lines_as_tubes=False, render=False, reset_camera=False)
-        elif (rid >= 0).any():  # regions too small to hold a whole face: glyphs
-            pts = pv.PolyData(np.asarray(m.registered.vertices)[rid >= 0])
-            self.plotter.add_mesh(pts, name="regions", color=REGION_COLOR, point_size=8,
-                                  render_points_as_spheres=True, render=False, reset_camera=False)
-        regs = [r for r in m.defects.get("defect_regions", []) if r.get("location") is not None]
-        if regs:
-            self.plotter.add_point_labels(
-                np.array([r["location"] for r in regs], dtype=float),
-                [f"R{r['id']} {float(r['peak_deviation']):+.2f}" for r in regs],
-                name="regions_labels", font_size=11, point_color=REGION_COLOR, point_size=6, text_color="black",
-                shape_opacity=0.55, always_visible=True, render=False)
+    # ------------------------------------------------------------------ colour scale
+    def set_scale(self, scale: ColourScale, render: bool = True) -> None:
+        """Draw deviations on ``scale``: the shown actor's table, range and bar are updated in place."""
+        self.scale = scale
+        actor = self.plotter.actors.get("registered")
+        if actor is None or self.current_mode() != "deviation" or self.meshes["registered"] is None:
+            return
+        fill_lookup_table(actor.mapper.lookup_table, scale)
+        actor.mapper.scalar_range = (scale.low, scale.high)
+        bar = dict(self.plotter.scalar_bars.items()).get("Deviation (mm)")
+        if bar is not None:
+            bar.SetNumberOfLabels(scale.label_count())
+            bar.SetLabelFormat(scale.label_format())
+        if render:
+            self.render()
 
-    def _draw_holes(self, m) -> None:
-        for passed, name, color in ((True, "holes_pass", "darkgreen"), (False, "holes_fail", "darkred")):
-            hs = [h for h in m.defects.get("holes", []) if bool(h.get("pass")) == passed and not h.get("missing")
-                  and (h.get("measured_center") or h.get("nominal_center")) is not None]
-            if not hs:
-                continue
-            pts = np.array([h.get("measured_center") or h.get("nominal_center") for h in hs], dtype=float)
-            labels = [f"{h.get('name', 'hole')} {float(h.get('deviation') or 0):.3f} mm "
-                      f"{'PASS' if passed else 'FAIL'}" for h in hs]
-            self.plotter.add_point_labels(pts, labels, name=name, font_size=11, text_color=color, point_color=color,
-                                          point_size=7, shape_opacity=0.6, always_visible=True, render=False)
+    def actor_colours(self, values: Sequence[float]) -> np.ndarray:
+        """RGB (k, 3) uint8 the registered actor draws for deviations ``values``
+        (its mapper's lookup table), empty when none is shown."""
+        return mapped_colours(self.plotter.actors.get("registered"), values)
+
+    # ------------------------------------------------------------------ clicks: probes and section points
+    def set_pick_mode(self, mode: str) -> None:
+        """What a click does: ``"probe"`` the part, collect the two points
+        of a ``"section"`` or of a distance to ``"measure"``, or (a drag)
+        select a box of vertices to ``"exclude"``."""
+        self.pick_mode = mode if mode in ("probe", "exclude") + TWO_POINT_MODES else "probe"
+        self._section_first = None
+        self.hint.setText(HINTS[self.pick_mode])
+        self.box.set_enabled(self.pick_mode == "exclude")
+        for button, own in ((self.measure, "measure"), (self.exclude, "exclude")):
+            button.blockSignals(True)
+            button.setChecked(self.pick_mode == own)
+            button.blockSignals(False)
+        self.pickModeChanged.emit(self.pick_mode)
+
+    def _on_box(self, rect, remove: bool) -> None:
+        ids = self.exclusion.in_box(rect)
+        self.boxSelected.emit(ids if remove else self.exclusion.selectable(ids), bool(remove))
+
+    def show_manual(self, ids) -> None:
+        """Mark the vertices excluded by hand (input indices of the scan), applied at the next run."""
+        self.exclusion.show_manual(ids)
+        self.render()
+
+    def _on_press(self, *_) -> None:
+        self._press = tuple(self.plotter.iren.interactor.GetEventPosition())
+
+    def _on_release(self, *_) -> None:
+        start, self._press = self._press, None
+        x, y = self.plotter.iren.interactor.GetEventPosition()
+        if start is None or abs(x - start[0]) > CLICK_PX or abs(y - start[1]) > CLICK_PX:
+            return  # a drag: the camera moved
+        p = self.pick(x, y)
+        if p is None:
+            return
+        mode = self.pick_mode
+        if mode == "probe":
+            self.pointPicked.emit(p)
+        elif self._section_first is None:
+            self._section_first = p
+            self.hint.setText(HINTS[mode + "2"])
+        else:
+            first, self._section_first = self._section_first, None
+            self.hint.setText(HINTS[mode])
+            if mode == "section":
+                self.sectionPicked.emit(first, p)
+            else:
+                self._remove("measure", "measure_labels")
+                d = draw_measure(self.plotter, first, p)
+                self.render()
+                self.distanceMeasured.emit(d, first, p)
+
+    def pick(self, x: int, y: int) -> Optional[np.ndarray]:
+        """The point of the registered scan (else the CAD) under display pixel
+        ``(x, y)`` (VTK's origin: bottom left), or None."""
+        return pick_point(self.plotter, x, y)
+
+    def display_position(self, point: Sequence[float]) -> tuple[float, float]:
+        """Widget pixel (x, y from the top left) of a 3D point (for tests and hints)."""
+        return display_position(self.plotter, point)
+
+    # ------------------------------------------------------------------ probe, callouts, sections
+    def show_probe(self, probe: Optional[dict]) -> None:
+        """Mark the probed point (None: no marker)."""
+        self._remove("probe")
+        draw_probe(self.plotter, probe)
+        self.render()
+
+    def show_callouts(self, callouts: list[dict]) -> None:
+        """The pinned callouts as numbered labels."""
+        self._remove("callouts")
+        draw_callouts(self.plotter, callouts)
+        self.render()
+
+    def show_sections(self, sections: list) -> None:
+        """The section planes' traces on the CAD."""
+        self._remove("sections", "sections_labels")
+        draw_sections(self.plotter, sections)
+        self.render()
 
     # ------------------------------------------------------------------ visibility and camera
     def _apply_visibility(self, *_, render: bool = True) -> None:
@@ -314,6 +427,7 @@ class SceneView(QWidget):
             if actor is not None:
                 actor.SetVisibility(on)
         bar_visible = self.show_reg.isChecked()
+        self.exclusion.set_visible(bar_visible)
         for bar in self.plotter.scalar_bars.values():
             bar.SetVisibility(bar_visible)
         if render:
@@ -337,6 +451,10 @@ class SceneView(QWidget):
 
     def view_top(self) -> None:
         self.plotter.view_xy(render=False)
+        self.reset_camera()
+
+    def view_front(self) -> None:
+        self.plotter.view_xz(render=False)
         self.reset_camera()
 
     def view_iso(self) -> None:

@@ -4,7 +4,8 @@
 A form over :class:`bofr_core.pipeline.InspectionSettings`: method, budget,
 tolerance, QoS noise threshold, CPD outlier weight, the search bounds of the
 method's two parameters (read from the registrar's ``parameters``), optional
-material for the elastic limit, seed, and a few advanced settings. Defaults
+material for the elastic limit, seed, the search's time limit, and a few
+advanced settings. Defaults
 are the CLI's (the dataclass defaults); every field has a tooltip; the
 values are remembered in a :class:`QSettings`.
 """
@@ -102,6 +103,11 @@ class SettingsPanel(QWidget):
         self.evals = _spin(1, 10_000)
         self.evals.setToolTip("Black-box evaluation budget of the bi-objective search (the paper used 50). "
                               "Each evaluation is one flexible registration.")
+        self.time_limit = _dspin(0.0, 86_400.0, 1, 30.0, " s")
+        self.time_limit.setSpecialValueText("no limit")  # 0: the search runs its whole budget
+        self.time_limit.setToolTip("Time limit of the whole search, seconds (the CLI's --time-limit; 0: none). "
+                                   "Once it is up no new evaluation starts and the result says so; each "
+                                   "evaluation is also limited to 10 x the first one's time (at least 10 s).")
         self.tolerance = _dspin(0.001, 100.0, 3, 0.1, " mm")
         self.tolerance.setToolTip("Overall profile tolerance, mm: deviations within +/- tolerance/2 pass "
                                   "(green on the deviation map).")
@@ -117,6 +123,7 @@ class SettingsPanel(QWidget):
         form = QFormLayout()
         form.addRow("Method", self.method)
         form.addRow("Evaluations", self.evals)
+        form.addRow("Time limit", self.time_limit)
         form.addRow("Tolerance", self.tolerance)
         form.addRow("QoS noise", self.noise)
         form.addRow("CPD outlier w", self.w)
@@ -231,6 +238,7 @@ class SettingsPanel(QWidget):
             max_scan_triangles=self.max_tri.value(), workers=self.workers.value(),
             elastic_limit=self.material.isChecked(), yield_strength_mpa=self.yield_strength.value(),
             youngs_modulus_mpa=self.youngs.value(), bounds=self._read_bounds(), alpha=self.alpha.value(),
+            time_limit=self.time_limit.value() or None,
         )
 
     def set_settings(self, s: pipeline.InspectionSettings) -> None:
@@ -241,6 +249,7 @@ class SettingsPanel(QWidget):
         self.method.blockSignals(False)
         self._current_method = self.current_method()
         self.evals.setValue(int(s.evals))
+        self.time_limit.setValue(float(s.time_limit or 0.0))
         self.tolerance.setValue(float(s.tolerance))
         self.noise.setValue(float(s.noise))
         self.w.setValue(float(s.w))

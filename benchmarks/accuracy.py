@@ -22,10 +22,19 @@ Targets (issue 4) for the default method on every case: every hole and
 contour defect within 100 um, SAE <= 50 um, zero-amplitude defects below
 50 um, dents within 100 um, fit p95 <= 40 um.
 
+The real-scan cases (issue 10: R1-R5, S1, S2, see docs/synthetic.md) are
+scored the same way on the part alone: the inspection leaves out the
+vertices it finds are not the part, and the truth says which are clutter;
+each row also counts the vertices it left out wrongly and the clutter it
+kept, and pairs of cases scanned from one part (R2-R5 against R1: clutter,
+point cloud) are compared defect by defect and vertex by vertex.
+
 Usage::
 
     python benchmarks/accuracy.py                       # everything (several minutes)
     python benchmarks/accuracy.py --cases A1,B --methods sheet,rigid --evals 20
+    python benchmarks/accuracy.py --cases R1,R2,R3,R4,R5,S1,S2 --methods sheet --evals 20 \
+        --out benchmarks/results/accuracy_real
 
 Writes ``benchmarks/results/accuracy.json`` and ``accuracy.md`` (the table
 the README quotes) and prints the table.
@@ -44,12 +53,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bofr_core.align import align_rigid  # noqa: E402
 from bofr_core.criteria import evaluate  # noqa: E402
 from bofr_core.measure import identify_defects  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
 from bofr_core.synthetic import CASES, make_case, write_case  # noqa: E402
+
+PAIRS = {"R2": "R1", "R3": "R1", "R4": "R1", "R5": "R1"}  # case -> the same part scanned cleanly, as a mesh
 
 TOL = 1.0
 PAPER_BOFR2_WORST_UM = {"B": 84, "C": 215, "D": 105}  # paper Tables 2-4, worst |KDA - EDA|
@@ -57,28 +67,45 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 def rigid_only(cad_path: Path, scan_path: Path, zones: list[dict]):
-    """Best rigid fit, no flexible step: (registered vertices, defects, criteria)."""
+    """Best rigid fit of the part, no flexible step: (registered part vertices, defects, criteria, part index)."""
     from bofr_core.io import read_mesh
+    from bofr_core.scan_part import find_part, load_scan
 
     cad, _ = read_mesh(cad_path)
-    scan, _ = read_mesh(scan_path)
+    scan, _ = load_scan(scan_path)
     q = SurfaceQuery(cad)
-    al = align_rigid(scan, cad, cad_query=q)
-    v = al.apply(scan.vertices)
-    reg = scan.copy(vertices=v)
-    crit = evaluate(scan.copy(vertices=v), v, cad, cad_query=q)
-    return v, identify_defects(reg, cad, cad_query=q, tolerance=TOL, zones=zones), crit
+    found = find_part(scan, cad, InspectionSettings(tolerance=TOL), cad_query=q)
+    part = found.part
+    v = found.alignment.apply(part.vertices)
+    reg = part.copy(vertices=v)
+    crit = evaluate(part.copy(vertices=v), v, cad, cad_query=q)
+    return v, identify_defects(reg, cad, cad_query=q, tolerance=TOL, zones=zones), crit, found.isolation.part_index
 
 
-def score(case, defects, reg_to_cad: np.ndarray) -> dict:
-    """Every defect's KDA vs EDA, MAE, SAE and the surface fit."""
+def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None = None) -> dict:
+    """Every defect's KDA vs EDA, MAE, SAE and the surface fit.
+
+    ``defects`` and ``reg_to_cad`` are per vertex of the inspected part, whose
+    input indices are ``part_index`` (all scan vertices when None); the
+    truth's clutter vertices never count in the fit.
+    """
+    n = case.scan.n_vertices
+    part_index = np.arange(n) if part_index is None else np.asarray(part_index, np.int64)
+    to_part = np.full(n, -1, np.int64)
+    to_part[part_index] = np.arange(len(part_index))
+    clutter = case.clutter_mask()
+    kept = np.zeros(n, bool)
+    kept[part_index] = True
     rows = []
     per_vertex_err: list[np.ndarray] = []
     zones = {z.name: z for z in defects.contours}
-    defect_vertices = np.zeros(case.scan.n_vertices, dtype=bool)
+    defect_vertices = np.zeros(n, dtype=bool)
+    lost = 0
     for d in case.defects:
-        ids = np.asarray(case.defect_vertex_ids.get(d.id, []), dtype=np.int64)
-        defect_vertices[ids] = True
+        ids_full = np.asarray(case.defect_vertex_ids.get(d.id, []), dtype=np.int64)
+        defect_vertices[ids_full] = True
+        lost += int(np.count_nonzero(to_part[ids_full] < 0))
+        ids = to_part[ids_full][to_part[ids_full] >= 0]  # defect vertices the inspection kept
         if d.kind == "hole":
             c = np.asarray(d.params["centre"])
             h = min(defects.holes, key=lambda h: np.linalg.norm(np.asarray(h.nominal_center) - c))
@@ -90,7 +117,7 @@ def score(case, defects, reg_to_cad: np.ndarray) -> dict:
             dev = defects.deviation[ids]
             sign = np.sign(d.params.get("height_mm", d.amplitude_mm)) or 1.0
             eda = float(np.max(sign * dev)) if len(ids) else float("nan")
-            kda_v = np.abs(case.kda[ids])
+            kda_v = np.abs(case.kda[part_index[ids]])
             per_vertex_err.append(np.abs(kda_v - sign * dev))
         kda = float(d.amplitude_mm)
         err = abs(kda - eda)
@@ -100,7 +127,8 @@ def score(case, defects, reg_to_cad: np.ndarray) -> dict:
                      "error_um": 1000 * err, "mae": err / TOL})
     defect_vertices |= case.kda > 0
     errs = np.concatenate(per_vertex_err) if per_vertex_err else np.zeros(1)
-    fit = float(np.percentile(reg_to_cad[~defect_vertices], 95))
+    fit_vertices = ~defect_vertices[part_index] & ~clutter[part_index]
+    fit = float(np.percentile(reg_to_cad[fit_vertices], 95))
     holes_contours = [r for r in rows if r["kind"] != "dent"]
     zero = [r for r in rows if r["kda_mm"] == 0]
     dents = [r for r in rows if r["kind"] == "dent"]
@@ -113,6 +141,10 @@ def score(case, defects, reg_to_cad: np.ndarray) -> dict:
         "mae_mean": float(np.mean([r["mae"] for r in rows])),
         "sae_um": 1000 * float(np.percentile(errs, 95)),
         "fit_p95_um": 1000 * fit,
+        "excluded": int(n - len(part_index)),
+        "excluded_wrongly": int(np.count_nonzero(~kept & ~clutter)),
+        "clutter_kept": int(np.count_nonzero(kept & clutter)),
+        "defect_vertices_lost": lost,
     }
 
 
@@ -129,6 +161,7 @@ def targets_met(s: dict) -> dict:
 
 def run(cases: list[str], methods: list[str], evals: int, workers: int) -> list[dict]:
     out = []
+    registered: dict[tuple[str, str], np.ndarray] = {}  # (case, method) -> registered vertices, NaN where left out
     with tempfile.TemporaryDirectory() as tmp:
         for name in cases:
             case = make_case(name, seed=0)
@@ -137,26 +170,53 @@ def run(cases: list[str], methods: list[str], evals: int, workers: int) -> list[
             for method in methods:
                 t0 = time.perf_counter()
                 if method == "rigid":
-                    _, defects, crit = rigid_only(paths["cad"], paths["scan"], zones)
+                    v, defects, crit, part_index = rigid_only(paths["cad"], paths["scan"], zones)
                     info = {"selected": None}
                 else:
                     settings = InspectionSettings(method=method, evals=evals, tolerance=TOL, workers=workers,
                                                   zones=zones)
                     insp = run_inspection(paths["cad"], paths["scan"], settings)
                     defects, crit = insp.defects, insp.criteria
+                    v = insp.registered.vertices
+                    part_index = (np.arange(insp.scan.n_vertices) if insp.isolation is None
+                                  else insp.isolation.part_index)
                     ev = insp.search.evaluations[insp.selected]
                     info = {"selected": insp.selected, "params": ev.params, "evaluations": len(insp.search.evaluations),
                             "pareto": len(insp.search.pareto), "timing": insp.timing}
                 seconds = time.perf_counter() - t0
-                s = score(case, defects, crit.reg_to_cad)
+                s = score(case, defects, crit.reg_to_cad, part_index)
                 row = {"case": name, "method": method, "seconds": seconds, **info, **s,
-                       "hausdorff": crit.hausdorff, "strain": crit.strain, "qos": crit.qos}
+                       "hausdorff": crit.hausdorff, "strain": crit.strain, "qos": crit.qos,
+                       "n_scan": case.scan.n_vertices, "conditions": case.info.get("scan_conditions")}
                 row["targets"] = targets_met(s)
+                full = np.full((case.scan.n_vertices, 3), np.nan)
+                full[part_index] = v
+                registered[(name, method)] = full
+                base = PAIRS.get(name)
+                if (base, method) in registered:
+                    row["versus"] = compare(case, row, registered[(name, method)],
+                                            next(r for r in out if r["case"] == base and r["method"] == method),
+                                            registered[(base, method)])
                 out.append(row)
                 print(f"{name:3s} {method:6s} {seconds:6.1f} s  holes/contours worst {s['worst_hole_contour_um']:7.1f} um"
                       f"  zero {s['worst_zero_um']:6.1f}  dent {s['worst_dent_um']:6.1f}  SAE {s['sae_um']:6.1f}"
                       f"  fit p95 {s['fit_p95_um']:6.1f} um", flush=True)
     return out
+
+
+def compare(case, row: dict, reg: np.ndarray, base_row: dict, base_reg: np.ndarray) -> dict:
+    """How far a case's answer is from the same part's clean mesh scan (``PAIRS``): the largest
+    difference of an estimated amplitude, and of a registered part vertex (matched through the truth's
+    clutter, which the clean scan lacks), um."""
+    part = np.flatnonzero(~case.clutter_mask())  # in order: the clean scan's vertices
+    d = np.linalg.norm(reg[part] - base_reg, axis=1)
+    eda = {r["id"]: r["eda_mm"] for r in base_row["defects"]}
+    return {"case": base_row["case"],
+            "max_eda_difference_um": max(1000 * abs(r["eda_mm"] - eda[r["id"]]) for r in row["defects"]),
+            "max_vertex_difference_um": 1000 * float(np.nanmax(d)) if np.isfinite(d).any() else float("nan"),
+            "p95_vertex_difference_um": 1000 * float(np.nanpercentile(d, 95)) if np.isfinite(d).any()
+            else float("nan"),
+            "time_ratio": row["seconds"] / base_row["seconds"]}
 
 
 def table(rows: list[dict]) -> str:
@@ -188,6 +248,19 @@ def table(rows: list[dict]) -> str:
                 d = per.get(m, {}).get(i)
                 cells.append("-" if d is None else f"{1000 * d['eda_mm']:.0f} ({d['error_um']:.0f})")
             lines.append(f"| {case} | {i} | {1000 * k:.0f} | " + " | ".join(cells) + " |")
+    real = [r for r in rows if r.get("conditions") or r["case"] in PAIRS]
+    if real:
+        lines += ["", "The part, not the clutter (vertices; versus: the same part's clean mesh scan, um):", "",
+                  "| case | method | scan vertices | left out | left out wrongly | clutter kept | defect vertices lost "
+                  "| versus | max defect difference | max vertex difference | p95 vertex difference | time ratio |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in real:
+            vs = r.get("versus") or {}
+            lines.append(
+                f"| {r['case']} | {r['method']} | {r['n_scan']} | {r['excluded']} | {r['excluded_wrongly']} | "
+                f"{r['clutter_kept']} | {r['defect_vertices_lost']} | {vs.get('case', '-')} | "
+                + (f"{vs['max_eda_difference_um']:.1f} | {vs['max_vertex_difference_um']:.1f} | "
+                   f"{vs['p95_vertex_difference_um']:.1f} | {vs['time_ratio']:.2f} |" if vs else "- | - | - | - |"))
     return "\n".join(lines) + "\n"
 
 
@@ -206,8 +279,10 @@ def main() -> None:
     stem = Path(a.out)
     stem.parent.mkdir(parents=True, exist_ok=True)
     cmd = "python benchmarks/accuracy.py " + " ".join(sys.argv[1:])
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), "unknown") if Path("/proc/cpuinfo").exists() else "unknown"
     stem.with_suffix(".json").write_text(json.dumps({"command": cmd.strip(), "units": "um unless stated",
-                                                     "rows": rows}, indent=1, default=float) + "\n")
+                                                     "cpu": cpu, "rows": rows}, indent=1, default=float) + "\n")
     stem.with_suffix(".md").write_text(f"Command: `{cmd.strip()}`\n\n" + md)
 
 

@@ -26,9 +26,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bofr_core.data import demo_case  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 PARTS = ("data_s", "images_3d_s", "images_plots_s", "pdf_s", "html_s", "csv_s", "write_s", "total_s")
 
 
@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             paths = write_case(make_case(args.case, seed=0), Path(tmp) / "case")
             cad, scan = paths["cad"], paths["scan"]
         else:
-            cad, scan = ROOT / "resources" / "demo" / "cad.ply", ROOT / "resources" / "demo" / "scan.ply"
+            cad, scan = demo_case() / "cad.ply", demo_case() / "scan.ply"
         t0 = time.perf_counter()
         insp = run_inspection(cad, scan, InspectionSettings(method=args.method, evals=args.evals, workers=1))
         t_insp = time.perf_counter() - t0

@@ -5,6 +5,7 @@
 ``bofr inspect``   the full inspection: search, selection, defects, outputs.
 ``bofr demo``      ``bofr inspect`` on the bundled demo case.
 ``bofr synth``     write a virtual case study with known defects.
+``bofr batch``     inspect many scans of one part on Dask: summary.csv and a trend report.
 
 Exit codes: 0 ok, 2 bad input (message on stderr), 1 other failure, 130
 cancelled (Ctrl-C).
@@ -15,16 +16,16 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import Optional, Sequence, TextIO
-
-import numpy as np
+from typing import TYPE_CHECKING, Optional, Sequence, TextIO
 
 from . import __version__
 from .errors import BofrError, Cancelled, InputError
 from .progress import Progress
 
+if TYPE_CHECKING:
+    from .pipeline import Inspection, InspectionSettings
+
 EXIT_OK, EXIT_FAILURE, EXIT_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
-DEMO_DIR = Path(__file__).resolve().parents[1] / "resources" / "demo"
 
 
 class ProgressPrinter:
@@ -138,7 +139,8 @@ def _refuse_overwrite(out: Path, *inputs: str) -> None:
 
 
 # ---------------------------------------------------------------------- inspect
-def _settings_from(args: argparse.Namespace):
+def _settings_from(args: argparse.Namespace) -> InspectionSettings:
+    from .measure.annotations import cli_requests
     from .pipeline import InspectionSettings
 
     bounds = {}
@@ -153,7 +155,9 @@ def _settings_from(args: argparse.Namespace):
     return InspectionSettings(
         zones=zones, method=args.method, evals=args.evals, tolerance=args.tolerance, noise=args.noise, w=args.w,
         seed=args.seed, align=not args.no_align, select=args.select, max_scan_triangles=args.max_scan_triangles,
-        workers=args.workers, elastic_limit=args.elastic_limit, bounds=bounds,
+        workers=args.workers, elastic_limit=args.elastic_limit, bounds=bounds, alignment=args.align,
+        time_limit=args.time_limit, cad_chord_tol=args.cad_chord_tol, cad_side=args.cad_side,
+        **cli_requests(args.scale, args.scale_range, args.scale_step, args.probe, args.section),
     )
 
 
@@ -175,7 +179,8 @@ def _read_zones(path: Path) -> list[dict]:
 
 
 def cmd_inspect(args: argparse.Namespace, cad: Optional[Path] = None, scan: Optional[Path] = None) -> int:
-    from .pipeline import run_inspection, write_outputs
+    from .pipeline import run_inspection
+    from .session import write_outputs
 
     cad = Path(cad or args.cad)
     scan = Path(scan or args.scan)
@@ -207,7 +212,7 @@ def cmd_inspect(args: argparse.Namespace, cad: Optional[Path] = None, scan: Opti
     return EXIT_OK
 
 
-def summary(insp) -> str:
+def summary(insp: Inspection) -> str:
     """Readable summary of an inspection for stdout."""
     s = insp.search
     ev = s.evaluations[insp.selected]
@@ -229,20 +234,23 @@ def summary(insp) -> str:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    cad, scan = DEMO_DIR / "cad.ply", DEMO_DIR / "scan.ply"
-    if args.zones is None and (DEMO_DIR / "zones.json").exists():
-        args.zones = str(DEMO_DIR / "zones.json")  # the demo part's named contour zones A-D
-    if not cad.exists() or not scan.exists():
-        raise InputError(f"the demo case is missing from {DEMO_DIR}: run resources/demo/make_demo.py or reinstall")
-    return cmd_inspect(args, cad, scan)
+    from .data import demo_case
+
+    demo = demo_case()  # an InputError naming what is missing if the install is broken
+    if args.zones is None:
+        args.zones = str(demo / "zones.json")  # the demo part's named contour zones A-D
+    return cmd_inspect(args, demo / "cad.ply", demo / "scan.ply")
 
 
 def cmd_synth(args: argparse.Namespace) -> int:
-    from .synthetic import CASES, make_case, write_case
+    from .synthetic import ALL_CASES, conditions_from_options, make_case, write_case
+    from .synthetic.conditions import resolve_case
 
-    if args.case not in CASES:
-        raise InputError(f"unknown case {args.case!r}: choose one of {', '.join(CASES)}")
-    case = make_case(args.case, seed=args.seed, pose=args.pose)
+    if args.case not in ALL_CASES:
+        raise InputError(f"unknown case {args.case!r}: choose one of {', '.join(ALL_CASES)}")
+    cond = conditions_from_options(resolve_case(args.case)[1], args.clutter, args.occlusions,
+                                   True if args.uneven else None, args.points)
+    case = make_case(args.case, seed=args.seed, pose=args.pose, conditions=cond)
     paths = write_case(case, Path(args.output))
     if not args.quiet:
         print(f"case {case.name}: CAD {case.cad.n_vertices} vertices, SCAN {case.scan.n_vertices} vertices, "
@@ -253,6 +261,7 @@ def cmd_synth(args: argparse.Namespace) -> int:
 
 # ----------------------------------------------------------------------- parser
 def _add_inspect_options(p: argparse.ArgumentParser) -> None:
+    from .brep import SIDES
     from .registration.methods import DEFAULT_METHOD, METHODS
 
     p.add_argument("-o", "--output", required=True, help="output directory (created)")
@@ -266,19 +275,67 @@ def _add_inspect_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--w", type=float, default=0.1, help="CPD outlier weight in [0, 1) (default 0.1)")
     p.add_argument("--seed", type=int, default=0, help="seed of the search (default 0)")
     p.add_argument("--no-align", action="store_true", help="skip the rigid pre-alignment")
+    p.add_argument("--align", default="best-fit", metavar="best-fit|holes:H1,H2|rps:FILE.json",
+                   help="rigid pre-alignment: best fit (default), two datum holes (named as in the report; "
+                        "the first fixes the position, the second the rotation) or 3-2-1/RPS datums from a "
+                        "JSON file (docs/align.md)")
     p.add_argument("--select", type=int, default=None, metavar="INDEX",
                    help="show this evaluation instead of the recommended member")
     p.add_argument("--max-scan-triangles", type=int, default=20_000,
                    help="simplify scans with more triangles before the search (default 20000)")
     p.add_argument("--workers", type=int, default=2, help="parallel evaluation processes (default 2)")
+    p.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                   help="stop the search after this long (evaluations still running are stopped and recorded as "
+                        "failed); each evaluation is also limited to 10x the first one's time, at least 10 s")
     p.add_argument("--elastic-limit", action="store_true",
                    help="members needing strain beyond yield/E (Al 7050) are infeasible")
     p.add_argument("--bounds", action="append", metavar="NAME=LOW:HIGH",
                    help="search bounds of one parameter, e.g. lam=0.1:100 (repeatable)")
     p.add_argument("--zones", metavar="FILE.json",
                    help="named contour zones to measure (JSON list of {name, polyline | arc_interval | vertex_ids})")
+    p.add_argument("--scale", choices=["tolerance", "surface"], default=None,
+                   help="deviation colour scale: bands at the tolerance (default) or the surface's measured range")
+    p.add_argument("--scale-range", nargs=2, type=float, metavar=("LOW", "HIGH"), help="colour scale range, mm")
+    p.add_argument("--scale-step", type=float, metavar="STEP", help="colour band width, mm (0: continuous)")
+    p.add_argument("--probe", action="append", metavar="[NAME=]X,Y,Z",
+                   help="probe a point (CAD frame, mm; --probe=-5,0,0 for a negative X): result.json probes and a "
+                        "report callout (repeatable)")
+    p.add_argument("--section", action="append", metavar="x=240|X1,Y1,Z1:X2,Y2,Z2",
+                   help="cross-section: an axis plane, or the plane through two points and the CAD normal (repeatable)")
+    p.add_argument("--cad-chord-tol", type=float, default=0.005, metavar="MM",
+                   help="STEP/IGES CAD: largest facet distance from the B-rep surface, mm (default 0.005)")
+    p.add_argument("--cad-side", choices=list(SIDES), default=None,
+                   help="STEP/IGES thin solid: the skin to inspect (default: the convex one, or +z when flat)")
     p.add_argument("--report", action="store_true", help="also write report.pdf, report.html and deviations.csv")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    import importlib
+
+    from .batch import run_batch
+
+    dask_workers, args.workers = args.workers, 1  # each inspection searches in one process, in its Dask task
+    pr = ProgressPrinter(quiet=args.quiet)
+    batch = run_batch(args.cad, args.scans, args.output, _settings_from(args), scheduler=args.scheduler,
+                      workers=dask_workers, progress=pr, report=args.report)
+    pr.done()
+    paths = dict(batch.files)
+    try:  # the trend report needs the renderer, which the core never imports: by name
+        paths.update(importlib.import_module("bofr_report.trend").write_trend(batch))
+    except ImportError as exc:
+        print(f"bofr: no trend report ({exc}): install the report extra: pip install -e '.[report]'", file=sys.stderr)
+    if not args.quiet:
+        n = len(batch.parts)
+        n_err = sum(p.verdict == "ERROR" for p in batch.parts)
+        n_pass = sum(p.verdict == "PASS" for p in batch.parts)
+        print(f"{n} parts: {n_pass} pass, {n - n_pass - n_err} fail, {n_err} not inspected "
+              f"({sum(p.status == 'skipped' for p in batch.parts)} already complete); {batch.seconds:.1f} s on "
+              f"{batch.scheduler}")
+        for p in batch.failed:
+            print(f"  {p.serial}: {p.verdict}: {'; '.join(p.failures) or p.error}")
+        print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -305,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("inspect", help="full inspection: search, selection, defects")
     i.add_argument("cad", help="nominal CAD mesh")
-    i.add_argument("scan", help="free-state scan mesh")
+    i.add_argument("scan", help="free-state scan: a mesh, or a point cloud (PLY without faces, .xyz .asc .pts .txt)")
     _add_inspect_options(i)
     i.set_defaults(func=cmd_inspect)
 
@@ -314,12 +371,31 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("synth", help="write a virtual case study with known defects")
-    s.add_argument("case", help="A1, A2, A3, B, C or D")
+    s.add_argument("case", help="A1, A2, A3, B, C or D (the paper's), R1-R5, S1, S2 (scanned as real parts are: "
+                                "docs/synthetic.md)")
     s.add_argument("-o", "--output", required=True, help="output directory")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--pose", action="store_true", help="apply a random rigid scanner pose")
+    s.add_argument("--clutter", metavar="bars,table,touching|none",
+                   help="pieces that are not the part: support bars 10 mm below it, the table around it, a tab "
+                        "touching its edge (default: the case's own)")
+    s.add_argument("--occlusions", type=int, metavar="N", help="N patches missing, half of them cutting the outer edge")
+    s.add_argument("--uneven", action="store_true", help="half of the part at twice the density")
+    s.add_argument("--points", choices=["ply", "xyz", "none"],
+                   help="write the scan as a point cloud: PLY without faces, or x y z text")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_synth)
+
+    b = sub.add_parser("batch", help="inspect many scans of one part on Dask: summary.csv and a trend report",
+                       conflict_handler="resolve")  # its --workers are Dask workers, not evaluation processes
+    b.add_argument("cad", help="nominal CAD: a mesh, or STEP/IGES")
+    b.add_argument("scans", nargs="+", help="scans: files, folders of scans, or a CSV with the columns serial,scan")
+    _add_inspect_options(b)
+    b.add_argument("--scheduler", metavar="ADDRESS",
+                   help="a running Dask scheduler, tcp://host:port (default: a LocalCluster on this machine)")
+    b.add_argument("--workers", type=int, default=None,
+                   help="LocalCluster worker processes, one thread each (default: the cores, at most one per part)")
+    b.set_defaults(func=cmd_batch)
     return parser
 
 

@@ -4,37 +4,25 @@
 :func:`run_inspection` is the one orchestration that the CLI, the GUI and the
 tests share: read and validate the meshes, pre-align the scan rigidly,
 simplify it if over-sampled, run the bi-objective search with the chosen
-registrar, select a member, carry it to the full-resolution scan, identify
-defects, and return a plain :class:`Inspection` that :func:`write_outputs`
-serialises (``registered.ply``, ``result.json``, ``members.npz``).
-
-Methods
--------
-``sheet``
-    The thin-sheet registrar (:mod:`bofr_core.registration.sheet`): bending free, stretch
-    expensive; objectives (Hausdorff, strain). The default.
-``bofr2``
-    The paper's BOFR-2: nonrigid CPD, objectives (Hausdorff, strain), QoS
-    selection.
-``bofr1``
-    BOFR-1: nonrigid CPD, objectives (Hausdorff, stretch), smallest-stretch
-    selection.
+registrar (:data:`bofr_core.registration.METHODS`; coarse-to-fine methods
+search on a further simplified copy and register the selected member once
+more on the full registration mesh, :func:`refine_selected`), carry the
+selected member to the full-resolution scan and identify its defects. It returns a frozen
+:class:`Inspection`; :func:`show_member` returns a new one showing another
+member. Writing and reopening results: :mod:`bofr_core.session`.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
-import json
-import platform
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import numpy as np
 
-from . import __version__
-from .errors import InputError
-from .files import to_json
+from .errors import Cancelled, InputError
 from .mesh import Mesh
 from .progress import CancelToken, Progress, ProgressCallback, check, emit
 from .proximity import SurfaceQuery
@@ -42,7 +30,12 @@ from .registration.base import Registrar
 from .registration.methods import DEFAULT_METHOD, METHODS, get_method
 from .registration.methods import make_registrar as _make_registrar
 
-RESULT_FORMAT = "bofr-inspect-result"
+if TYPE_CHECKING:
+    from .align import AlignmentResult
+    from .criteria import Criteria
+    from .isolate import Isolation
+    from .measure import DefectReport
+    from .search import SearchResult, SearchSettings
 
 
 @dataclass
@@ -56,7 +49,7 @@ class InspectionSettings:
     evals : int or None
         Black-box evaluation budget of the search; None takes the method's
         default (:data:`bofr_core.registration.METHODS`: 50 for CPD as in the paper,
-        20 for sheet).
+        8 for sheet).
     tolerance : float
         Overall profile tolerance, mm (the paper's virtual cases: 1.0).
     noise : float
@@ -67,6 +60,9 @@ class InspectionSettings:
         Seed of every random choice (NOMAD, sampling).
     align : bool
         Rigidly pre-align the scan onto the CAD first.
+    alignment : str
+        How (``--align``): ``"best-fit"`` (default), ``"holes:H1,H2"`` or
+        ``"rps:FILE.json"`` (datums; :func:`bofr_core.align.parse_alignment`).
     select : int or None
         Choose this evaluation index instead of the recommended member.
     max_scan_triangles : int
@@ -85,6 +81,30 @@ class InspectionSettings:
         User contour zones, each ``{"name": ..., "polyline": [[x, y, z], ...]}``
         (or ``"arc_interval": [s0, s1]`` mm, or ``"vertex_ids"`` of the CAD);
         measured in addition to the automatic edge zones.
+    colour_scale : dict
+        The deviation colour scale asked for: ``{"preset": "tolerance" |
+        "surface", "low", "high", "step"}`` (mm; missing = the preset's; step 0
+        continuous). See :mod:`bofr_core.measure.colour_scale`.
+    probes : list of dict
+        Probe points ``{"name", "point": [x, y, z]}`` (CAD frame, mm), the
+        report's numbered callouts.
+    sections : list of dict
+        Cross-section planes ``{"name", "axis": "x", "value": 240}`` or
+        ``{"name", "p1", "p2"}``. Scale, probes and sections are resolved on
+        the shown member when results are written
+        (:mod:`bofr_core.measure.annotations`); they never change the search.
+    time_limit : float or None
+        Seconds for the whole search (``--time-limit``); each evaluation is
+        also limited to 10 x the first one's time (at least 10 s). Evaluations
+        over a limit are recorded as failed (:mod:`bofr_core.search._guard`).
+    cad_chord_tol : float
+        STEP/IGES CAD: largest facet/chord distance from the B-rep, mm (``--cad-chord-tol``).
+    cad_side : str or None
+        STEP/IGES thin solid: the skin inspected (``--cad-side``; :data:`bofr_core.brep.SIDES`).
+    exclude_vertices : list of int
+        Vertices of the scan as read (input order) the user excluded by hand
+        (the GUI's box selection): left out of the part like clutter, reason
+        "excluded by the user" (:func:`bofr_core.isolate.select_part`).
     """
 
     method: str = DEFAULT_METHOD
@@ -94,6 +114,7 @@ class InspectionSettings:
     w: float = 0.1
     seed: int = 0
     align: bool = True
+    alignment: str = "best-fit"
     select: Optional[int] = None
     max_scan_triangles: int = 20_000
     workers: int = 2
@@ -103,6 +124,13 @@ class InspectionSettings:
     bounds: dict[str, tuple[float, float]] = field(default_factory=dict)
     alpha: float = 0.05
     zones: list[dict[str, Any]] = field(default_factory=list)
+    colour_scale: dict[str, Any] = field(default_factory=dict)
+    probes: list[dict[str, Any]] = field(default_factory=list)
+    sections: list[dict[str, Any]] = field(default_factory=list)
+    time_limit: Optional[float] = None
+    cad_chord_tol: float = 0.005
+    cad_side: Optional[str] = None
+    exclude_vertices: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.evals is None:
@@ -121,8 +149,13 @@ class InspectionSettings:
             raise InputError(f"--w (CPD outlier weight) must be in [0, 1), got {self.w}")
         if self.max_scan_triangles < 100:
             raise InputError(f"--max-scan-triangles must be at least 100, got {self.max_scan_triangles}")
+        if self.time_limit is not None and not (np.isfinite(self.time_limit) and self.time_limit > 0):
+            raise InputError(f"--time-limit must be a positive number of seconds, got {self.time_limit}")
         if self.workers < 1:
             raise InputError(f"--workers must be at least 1, got {self.workers}")
+        if any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0 for i in self.exclude_vertices):
+            raise InputError("exclude_vertices must be vertex indices of the scan (integers >= 0): clear the "
+                             "exclusion and select again")
         if not (0 < self.alpha < 0.5):
             raise InputError(f"alpha (ESD significance) must be in (0, 0.5), got {self.alpha}")
         if self.yield_strength_mpa <= 0 or self.youngs_modulus_mpa <= 0:
@@ -131,6 +164,11 @@ class InspectionSettings:
             if not isinstance(z, dict) or not isinstance(z.get("name"), str):
                 raise InputError(f"contour zone {z!r}: each zone needs a name and one of polyline, "
                                  "arc_interval or vertex_ids")
+        from .align import parse_alignment
+        from .measure.annotations import requests
+
+        parse_alignment(self.alignment)  # a bad --align (or its datum file) fails before any work
+        requests(self)  # the colour scale, probes and sections asked for
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready settings."""
@@ -147,7 +185,7 @@ class InspectionSettings:
         return cls(**known)
 
 
-@dataclass
+@dataclass(frozen=True)
 class InputInfo:
     """What was read: for result files and reports."""
 
@@ -157,28 +195,65 @@ class InputInfo:
     n_faces: int
     sha256: str
     validation: dict[str, Any]
+    features: Optional[dict[str, Any]] = None  # a B-rep CAD's nominal features (bofr_core.brep)
 
 
-@dataclass
-class Inspection:
-    """Everything an inspection produced; plain data.
+@dataclass(frozen=True)
+class MemberResult:
+    """One member of the search carried to the full-resolution scan.
 
     Attributes
     ----------
+    index : int
+        Its index in ``search.evaluations``.
+    registered : Mesh
+        The scan's vertices (same order) and faces, registered, CAD frame.
+    criteria : Criteria
+        Criteria of ``registered`` against the CAD.
+    defects : DefectReport
+        The defects identified on ``registered``.
+    """
+
+    index: int
+    registered: Mesh
+    criteria: Criteria
+    defects: DefectReport
+
+
+@dataclass(frozen=True)
+class Inspection:
+    """Everything an inspection produced, showing one member; plain, frozen data.
+
+    Build another view of the same search with :func:`show_member` (a new
+    Inspection); the mappings and arrays inside are shared and never changed.
+
+    Attributes
+    ----------
+    settings : InspectionSettings
     cad, scan : Mesh
         The meshes as read (scan in the scanner's frame).
+    cad_info, scan_info : InputInfo
+    alignment : AlignmentResult
+        The rigid pre-alignment of the scan onto the CAD.
     aligned_scan : Mesh
         The scan after the rigid pre-alignment (the registration's rest shape).
     work_scan : Mesh
         The mesh the search registered: ``aligned_scan`` or its simplification.
-    registered : Mesh
-        The selected member carried to the full-resolution scan: the input's
-        vertices (same order) and faces, in the CAD frame.
     search : SearchResult
-        Every evaluation, the front, the selection.
-    defects : DefectReport
-    criteria : Criteria
-        Criteria of ``registered`` against the CAD.
+        Every evaluation, the front, the recommended member; ``search.selected``
+        is the shown member.
+    member : MemberResult
+        The shown member: registered scan, criteria, defects.
+    timing : dict
+        Seconds per stage (``read_s`` ... ``total_s``) of the run.
+    member_vertices : dict
+        Evaluation index -> registered vertices on ``work_scan``, shape (m, 3),
+        of every successful evaluation.
+    isolation : Isolation or None
+        Which vertices of the scan as read are the part (:mod:`bofr_core.isolate`);
+        ``scan`` is then that part, ``input_scan`` the scan as read (a point
+        cloud: its points with the triangles built for them).
+    input_scan : Mesh or None
     """
 
     settings: InspectionSettings
@@ -186,20 +261,40 @@ class Inspection:
     scan: Mesh
     cad_info: InputInfo
     scan_info: InputInfo
-    alignment: Any
+    alignment: AlignmentResult
     aligned_scan: Mesh
     work_scan: Mesh
-    search: Any
-    registered: Mesh
-    criteria: Any
-    defects: Any
+    search: SearchResult
+    member: MemberResult
     timing: dict[str, float]
     member_vertices: dict[int, np.ndarray] = field(default_factory=dict)
+    isolation: Optional[Isolation] = None
+    input_scan: Optional[Mesh] = None
 
     @property
-    def selected(self) -> Optional[int]:
+    def selected(self) -> int:
         """Index of the shown member in ``search.evaluations``."""
-        return self.search.selected
+        return self.member.index
+
+    @property
+    def registered(self) -> Mesh:
+        """The shown member's registered scan (``member.registered``)."""
+        return self.member.registered
+
+    @property
+    def criteria(self) -> Criteria:
+        """The shown member's criteria (``member.criteria``)."""
+        return self.member.criteria
+
+    @property
+    def defects(self) -> DefectReport:
+        """The shown member's defects (``member.defects``)."""
+        return self.member.defects
+
+    @property
+    def recommended(self) -> Optional[int]:
+        """The member the search's heuristic recommends (None without a front)."""
+        return self.search.recommended
 
     @property
     def warnings(self) -> list[str]:
@@ -208,10 +303,12 @@ class Inspection:
         w += [f"{self.scan_info.name}: {x}" for x in self.scan_info.validation.get("warnings", [])]
         if getattr(self.alignment, "ambiguous", False):
             w.append(alignment_warning(self.alignment))
-        return w
+        from .scan_part import inspection_warnings
+
+        return w + inspection_warnings(self)  # vertices left out, registrations not converged
 
 
-def alignment_warning(al: Any) -> str:
+def alignment_warning(al: AlignmentResult) -> str:
     """The sentence that says a pre-alignment was ambiguous."""
     return (
         "rigid pre-alignment was ambiguous (near-symmetric part): the runner-up pose scored "
@@ -229,11 +326,19 @@ def sha256_of(path: Path) -> str:
     return h.hexdigest()
 
 
-def load_mesh(path: Path | str) -> tuple[Mesh, InputInfo]:
-    """Read and validate one input mesh (raises InputError on bad input)."""
+def load_mesh(path: Path | str, *, cad_chord_tol: Optional[float] = None,
+              cad_side: Optional[str] = None) -> tuple[Mesh, InputInfo]:
+    """Read and validate one input mesh, or a STEP/IGES CAD tessellated with
+    its B-rep features (:func:`bofr_core.brep.read_brep`); InputError on bad input."""
     from .io import read_mesh
 
     p = Path(path)
+    if p.suffix.lower() in (".step", ".stp", ".iges", ".igs"):
+        from .brep import DEFAULT_CHORD_TOL_MM, read_brep
+
+        mesh, feats, rep = read_brep(p, DEFAULT_CHORD_TOL_MM if cad_chord_tol is None else cad_chord_tol, cad_side)
+        return mesh, InputInfo(str(p.resolve()), p.name, mesh.n_vertices, mesh.n_faces, sha256_of(p),
+                               rep.to_dict(), feats.to_dict())
     mesh, report = read_mesh(p)
     info = InputInfo(str(p.resolve()), p.name, mesh.n_vertices, mesh.n_faces, sha256_of(p), report.to_dict())
     return mesh, info
@@ -244,7 +349,7 @@ def make_registrar(settings: InspectionSettings) -> Registrar:
     return _make_registrar(settings.method, w=settings.w, bounds=settings.bounds)
 
 
-def search_settings(settings: InspectionSettings) -> Any:
+def search_settings(settings: InspectionSettings) -> SearchSettings:
     """The search's settings derived from the inspection's."""
     from .search import SearchSettings
 
@@ -261,6 +366,7 @@ def search_settings(settings: InspectionSettings) -> Any:
         yield_strength_mpa=float(settings.yield_strength_mpa),
         youngs_modulus_mpa=float(settings.youngs_modulus_mpa),
         select=settings.select,
+        time_limit=settings.time_limit,
     )
 
 
@@ -277,11 +383,11 @@ def run_inspection(
     Parameters
     ----------
     cad_path, scan_path : path
-        Input meshes (STL, OFF, PLY, OBJ, VTK, VTP), mm.
+        Input meshes (STL, OFF, PLY, OBJ, VTK, VTP), mm; the CAD may be STEP/IGES.
     settings : InspectionSettings, optional
     progress : callable, optional
         Receives :class:`~bofr_core.progress.Progress` events (stages ``read``,
-        ``align``, ``simplify``, ``search``, ``defects``).
+        ``align``, ``simplify``, ``search``, ``refine`` (coarse-to-fine methods), ``defects``).
     cancel : CancelToken, optional
         Checked between stages and inside the search. A cancelled search still
         returns an Inspection built from the evaluations made so far
@@ -292,6 +398,8 @@ def run_inspection(
     -------
     Inspection
     """
+    from .scan_part import load_scan
+
     s = settings or InspectionSettings()
     s.validate()
     timing: dict[str, float] = {}
@@ -299,9 +407,9 @@ def run_inspection(
 
     t0 = time.perf_counter()
     emit(progress, Progress("read", 0, 2, "reading the CAD"))
-    cad, cad_info = load_mesh(cad_path)
+    cad, cad_info = load_mesh(cad_path, cad_chord_tol=s.cad_chord_tol, cad_side=s.cad_side)
     emit(progress, Progress("read", 1, 2, "reading the scan"))
-    scan, scan_info = load_mesh(scan_path)
+    scan, scan_info = load_scan(scan_path)  # a mesh, or a point cloud meshed (bofr_core.pointcloud)
     if Path(cad_path).resolve() == Path(scan_path).resolve():
         raise InputError(f"the CAD and the scan are the same file ({cad_path}): give the scan of the part as SCAN")
     timing["read_s"] = time.perf_counter() - t0
@@ -322,9 +430,8 @@ def inspect_meshes(
     t_start: Optional[float] = None,
 ) -> Inspection:
     """:func:`run_inspection` on meshes already in memory (same parameters)."""
-    from .align import AlignmentResult, align_rigid
+    from .scan_part import find_part
     from .search import run_search
-    from .simplify import simplify
 
     s = settings
     s.validate()
@@ -334,31 +441,29 @@ def inspect_meshes(
     scan_info = scan_info or InputInfo("", scan.name, scan.n_vertices, scan.n_faces, "", {"warnings": []})
     cad_query = SurfaceQuery(cad)
 
-    # Simplify first (in the scanner's frame), so that the alignment and the
-    # search both work on the small mesh; a rigid motion commutes with it.
+    # The part of the scan (pieces and vertices that are not it are left out: bofr_core.isolate),
+    # simplified first (in the scanner's frame), so that the alignment and the search both work on
+    # the small mesh; a rigid motion commutes with it. Coarse-to-fine methods search on a further
+    # simplified copy (``small``), which is what is aligned.
     t0 = time.perf_counter()
     check(cancel)
     if scan.n_faces > s.max_scan_triangles:
         emit(progress, Progress("simplify", 0, 1, f"simplifying the scan to {s.max_scan_triangles} triangles"))
-    coarse = simplify(scan, s.max_scan_triangles)
-    timing["simplify_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    check(cancel)
-    if s.align:
-        alignment = align_rigid(coarse, cad, cad_query=cad_query, progress=progress, cancel=cancel)
-    else:
-        alignment = AlignmentResult.identity()
+    found = find_part(scan, cad, s, search_triangles=get_method(s.method).search_triangles, cad_query=cad_query,
+                      progress=progress, cancel=cancel, timing=timing)
+    input_scan, scan = scan, found.part
+    (coarse, small), alignment = found.prepared, found.alignment
     aligned = scan.copy(vertices=alignment.apply(scan.vertices))
     work = aligned if coarse is scan else coarse.copy(vertices=alignment.apply(coarse.vertices))
-    timing["align_s"] = time.perf_counter() - t0
+    searched = work if small is coarse else small.copy(vertices=alignment.apply(small.vertices))
+    timing["align_s"] = time.perf_counter() - t0 - timing.get("simplify_s", 0.0)
 
     t0 = time.perf_counter()
     registrar = make_registrar(s)
-    registrar.prepare(work, cad, cad_query)
+    registrar.prepare(searched, cad, cad_query)
     timing["prepare_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    result = run_search(registrar, work, cad, search_settings(s), cad_query=cad_query, progress=progress,
+    result = run_search(registrar, searched, cad, search_settings(s), cad_query=cad_query, progress=progress,
                         cancel=cancel)
     timing["search_s"] = time.perf_counter() - t0
     if result.selected is None:
@@ -369,16 +474,128 @@ def inspect_meshes(
             "Check that the scan and the CAD are the same part, in millimetres"
         )
     member_vertices = {e.index: e.vertices for e in result.evaluations if e.ok and e.vertices is not None}
-    insp = Inspection(
-        settings=s, cad=cad, scan=scan, cad_info=cad_info, scan_info=scan_info, alignment=alignment,
-        aligned_scan=aligned, work_scan=work, search=result, registered=aligned, criteria=None, defects=None,
-        timing=timing, member_vertices=member_vertices,
-    )
+    if searched is not work:
+        t0 = time.perf_counter()
+        member_vertices = refine_selected(result, s, searched, work, member_vertices, cad=cad, cad_query=cad_query,
+                                          progress=progress, cancel=cancel)
+        timing["refine_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    show_member(insp, result.selected, cad_query=cad_query, progress=progress)
+    member = member_result(result.selected, settings=s, cad=cad, scan=scan, aligned_scan=aligned, work_scan=work,
+                           member_vertices=member_vertices, cad_query=cad_query, progress=progress,
+                           nominal=cad_info.features)
     timing["defects_s"] = time.perf_counter() - t0
     timing["total_s"] = time.perf_counter() - t_start
-    return insp
+    return Inspection(
+        settings=s, cad=cad, scan=scan, cad_info=cad_info, scan_info=scan_info, alignment=alignment,
+        aligned_scan=aligned, work_scan=work, search=result, member=member, timing=timing,
+        member_vertices=member_vertices, isolation=found.isolation, input_scan=input_scan,
+    )
+
+
+def refine_selected(result: SearchResult, settings: InspectionSettings, searched: Mesh, work: Mesh,
+                    member_vertices: dict[int, np.ndarray], *, cad: Mesh, cad_query: SurfaceQuery,
+                    progress: Optional[ProgressCallback] = None,
+                    cancel: Optional[CancelToken] = None) -> dict[int, np.ndarray]:
+    """Coarse-to-fine: every member carried from ``searched`` to ``work``, the selected one registered again there.
+
+    The selected member's parameters are registered once more on ``work``
+    (a registrar of the method prepared on it), starting from its carried
+    registration; the other members are carried only (shown as searched).
+    Skipped, carrying only, when the search was cancelled.
+
+    Returns
+    -------
+    dict
+        Evaluation index -> registered vertices on ``work``, shape (m, 3).
+    """
+    from .simplify import Carrier
+
+    carry = Carrier(searched, work.vertices)
+    out = {i: carry(v) for i, v in member_vertices.items()}
+    sel = result.selected
+    if sel is None or result.cancelled or sel not in out:
+        return out
+    emit(progress, Progress("refine", 0, 1, f"registering evaluation {sel} on the {work.n_vertices}-vertex scan"))
+    fine = make_registrar(settings)
+    fine.prepare(work, cad, cad_query)
+    # The time guard's per-evaluation limit, scaled to the finer mesh (a factorisation costs ~n^1.5) and
+    # doubled (one cold registration, not a warm-started one): bofr_core.search._guard
+    from .search._guard import EvaluationTimeout, guarded
+
+    limit = (result.time_guard or {}).get("evaluation_limit_s")
+    ratio = max(1.0, work.n_vertices / max(searched.n_vertices, 1))
+    limit = None if limit is None else 2.0 * limit * ratio ** 1.5
+    try:
+        reg = fine.register(dict(result.evaluations[sel].params), initial=out[sel],
+                            cancel=guarded(cancel, (limit, None)))
+    except (Cancelled, EvaluationTimeout):  # keep the carried member, as a cancelled search keeps what it has
+        return out
+    out[sel] = np.asarray(reg.vertices, dtype=np.float64)
+    emit(progress, Progress("refine", 1, 1, "done"))
+    return out
+
+
+def member_result(
+    index: int,
+    *,
+    settings: InspectionSettings,
+    cad: Mesh,
+    scan: Mesh,
+    aligned_scan: Mesh,
+    work_scan: Mesh,
+    member_vertices: dict[int, np.ndarray],
+    cad_query: Optional[SurfaceQuery] = None,
+    progress: Optional[ProgressCallback] = None,
+    nominal: Optional[dict[str, Any]] = None,
+) -> MemberResult:
+    """Carry evaluation ``index`` to the full-resolution scan and measure it.
+
+    Parameters
+    ----------
+    index : int
+        A successful evaluation (a key of ``member_vertices``).
+    settings : InspectionSettings
+        Noise, tolerance, alpha and zones of the measurement.
+    cad, scan, aligned_scan, work_scan : Mesh
+        As in :class:`Inspection`.
+    member_vertices : dict
+        Evaluation index -> registered vertices on ``work_scan``, shape (m, 3).
+    cad_query : SurfaceQuery, optional
+        Prebuilt query of ``cad`` to reuse.
+    nominal : dict, optional
+        A B-rep CAD's features (:attr:`InputInfo.features`): its holes and
+        contour edges are measured as given, not fitted to the CAD mesh.
+
+    Raises
+    ------
+    InputError
+        ``index`` is not a successful evaluation.
+    """
+    from .brep import nominal_specs
+    from .criteria import evaluate
+    from .measure import identify_defects
+    from .simplify import carry_displacement
+
+    if index not in member_vertices:
+        ok = sorted(member_vertices)
+        raise InputError(f"evaluation {index} cannot be shown: choose one of the successful evaluations {ok}")
+    v = member_vertices[index]
+    if work_scan is aligned_scan or work_scan.n_vertices == aligned_scan.n_vertices:
+        full = np.asarray(v, dtype=np.float64)
+    else:
+        full = carry_displacement(work_scan, v, aligned_scan.vertices)
+    cad_query = cad_query or SurfaceQuery(cad)
+    emit(progress, Progress("defects", 0, 1, "identifying defects"))
+    crit = evaluate(aligned_scan, full, cad, noise=settings.noise, cad_query=cad_query)
+    registered = scan.copy(vertices=full, name=f"{scan.name} (registered)")
+    holes, edges = nominal_specs(nominal)
+    defects = identify_defects(
+        registered, cad, cad_query=cad_query, tolerance=settings.tolerance,
+        alpha=settings.alpha, vertex_strain=crit.vertex_strain, zones=settings.zones or None,
+        nominal_holes=holes, nominal_zones=edges,
+    )
+    emit(progress, Progress("defects", 1, 1, "done"))
+    return MemberResult(index=int(index), registered=registered, criteria=crit, defects=defects)
 
 
 def show_member(
@@ -387,196 +604,15 @@ def show_member(
     *,
     cad_query: Optional[SurfaceQuery] = None,
     progress: Optional[ProgressCallback] = None,
-) -> None:
-    """Make evaluation ``index`` the shown member: carry it to full resolution,
-    recompute its criteria and defects (in place).
+) -> Inspection:
+    """A new Inspection showing evaluation ``index``: carried to full
+    resolution, its criteria and defects recomputed. ``insp`` is unchanged.
 
     Raises InputError if ``index`` is not a successful evaluation.
     """
-    from .criteria import evaluate
-    from .measure import identify_defects
-    from .simplify import carry_displacement
-
-    if index not in insp.member_vertices:
-        ok = sorted(insp.member_vertices)
-        raise InputError(f"evaluation {index} cannot be shown: choose one of the successful evaluations {ok}")
-    v = insp.member_vertices[index]
-    if insp.work_scan is insp.aligned_scan or insp.work_scan.n_vertices == insp.aligned_scan.n_vertices:
-        full = np.asarray(v, dtype=np.float64)
-    else:
-        full = carry_displacement(insp.work_scan, v, insp.aligned_scan.vertices)
-    cad_query = cad_query or SurfaceQuery(insp.cad)
-    emit(progress, Progress("defects", 0, 1, "identifying defects"))
-    crit = evaluate(insp.aligned_scan, full, insp.cad, noise=insp.settings.noise, cad_query=cad_query)
-    registered = insp.scan.copy(vertices=full, name=f"{insp.scan.name} (registered)")
-    defects = identify_defects(
-        registered, insp.cad, cad_query=cad_query, tolerance=insp.settings.tolerance,
-        alpha=insp.settings.alpha, vertex_strain=crit.vertex_strain, zones=insp.settings.zones or None,
-    )
-    insp.search.selected = index
-    insp.registered = registered
-    insp.criteria = crit
-    insp.defects = defects
-    emit(progress, Progress("defects", 1, 1, "done"))
-
-
-# ---------------------------------------------------------------------- output
-def result_dict(insp: Inspection) -> dict[str, Any]:
-    """The JSON document of an inspection (``result.json``)."""
-    search = insp.search.to_dict()
-    d: dict[str, Any] = {
-        "format": RESULT_FORMAT,
-        "version": __version__,
-        "units": "mm",
-        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
-        "software": {"bofr_inspect": __version__, "python": platform.python_version(), "numpy": np.__version__},
-        "inputs": {"cad": asdict(insp.cad_info), "scan": asdict(insp.scan_info)},
-        "settings": insp.settings.to_dict(),
-        "warnings": insp.warnings,
-        "alignment": insp.alignment.to_dict(),
-        "registration_mesh": {
-            "n_vertices": insp.work_scan.n_vertices,
-            "n_faces": insp.work_scan.n_faces,
-            "simplified": insp.work_scan is not insp.aligned_scan,
-        },
-        "method": insp.settings.method,
-        "objectives": list(search.get("objectives", [])),
-        "parameters": search.get("parameters", []),
-        "evaluations": search["evaluations"],
-        "pareto": search["pareto"],
-        "selected": insp.search.selected,
-        "recommended": search.get("recommended", insp.search.selected),
-        "selection_reason": search.get("selection_reason", ""),
-        "cancelled": bool(search.get("cancelled", False)),
-        "registered": {**insp.criteria.scalars(), "p95_distance": float(np.percentile(insp.criteria.reg_to_cad, 95))},
-        "search": {k: search.get(k) for k in ("nomad_pareto", "stop_reason", "nomad_parameters", "settings",
-                                               "seconds")},
-        "timing": {k: round(float(v), 4) for k, v in insp.timing.items()},
-    }
-    d.update(insp.defects.to_dict())
-    return d
-
-
-def point_data(insp: Inspection) -> dict[str, np.ndarray]:
-    """Per-vertex arrays written as properties of ``registered.ply``."""
-    df = insp.defects
-    return {
-        "deviation": np.asarray(df.deviation, dtype=np.float64),
-        "strain": np.asarray(insp.criteria.vertex_strain, dtype=np.float64),
-        "distance": np.asarray(insp.criteria.reg_to_cad, dtype=np.float64),
-        "outlier": np.asarray(df.outlier, dtype=np.float64),
-        "region_id": np.asarray(df.region_id, dtype=np.float64),
-    }
-
-
-def write_outputs(insp: Inspection, outdir: Path | str, *, inputs: tuple[Path | str, ...] = ()) -> dict[str, Path]:
-    """Write ``registered.ply``, ``result.json`` and ``members.npz`` atomically.
-
-    Parameters
-    ----------
-    insp : Inspection
-    outdir : path
-        Created if missing.
-    inputs : paths
-        Input files that must never be overwritten (checked).
-
-    Returns
-    -------
-    dict
-        Name -> path of every file written.
-    """
-    from .files import atomic_write_bytes, atomic_write_text
-    from .io import write_mesh
-
-    out = Path(outdir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output directory {out} exists and is not a directory: choose another -o")
-    out.mkdir(parents=True, exist_ok=True)
-    paths = {"registered": out / "registered.ply", "result": out / "result.json", "members": out / "members.npz"}
-    protected = {Path(p).resolve() for p in inputs if p}
-    protected |= {Path(i.path).resolve() for i in (insp.cad_info, insp.scan_info) if i.path}
-    for p in paths.values():
-        if p.resolve() in protected:
-            raise InputError(f"refusing to overwrite the input file {p}: choose another output directory")
-    write_mesh(paths["registered"], insp.registered, point_data=point_data(insp),
-               comment=f"BOFR Inspect {__version__} registered scan, method {insp.settings.method}, "
-                       f"evaluation {insp.selected}")
-    atomic_write_bytes(paths["members"], members_npz(insp))
-    atomic_write_text(paths["result"], to_json(result_dict(insp)))
-    return paths
-
-
-def members_npz(insp: Inspection) -> bytes:
-    """Registered vertices of every successful evaluation (on the mesh the
-    search registered), plus that mesh, so a session reopens without
-    recomputing. Units mm."""
-    import io as _io
-
-    buf = _io.BytesIO()
-    arrays = {f"eval_{i:04d}": v for i, v in insp.member_vertices.items()}
-    np.savez_compressed(
-        buf, units=np.array("mm"), version=np.array(__version__),
-        cad_vertices=insp.cad.vertices, cad_faces=insp.cad.faces,
-        scan_vertices=insp.scan.vertices, scan_faces=insp.scan.faces,
-        aligned_vertices=insp.aligned_scan.vertices,
-        work_vertices=insp.work_scan.vertices, work_faces=insp.work_scan.faces, **arrays,
-    )
-    return buf.getvalue()
-
-
-def load_inspection(outdir: Path | str) -> Inspection:
-    """Reopen an inspection written by :func:`write_outputs`, without re-running
-    the search.
-
-    Every evaluation's registered vertices come from ``members.npz``; only the
-    shown member's full-resolution carry, criteria and defects are recomputed
-    (deterministic, well under a second at case-A size).
-
-    Raises
-    ------
-    InputError
-        The folder is not a BOFR Inspect output folder, or its files are damaged.
-    """
-    from .align import AlignmentResult
-    from .search import SearchResult
-
-    out = Path(outdir)
-    rpath, npath = out / "result.json", out / "members.npz"
-    if not rpath.is_file() or not npath.is_file():
-        raise InputError(f"{out} is not a saved inspection: it needs result.json and members.npz "
-                         "(written by bofr inspect or the GUI's Save session)")
-    try:
-        d = json.loads(rpath.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{rpath}: cannot be read as JSON ({exc}); the session is damaged") from None
-    if d.get("format") != RESULT_FORMAT:
-        raise InputError(f"{rpath}: not a BOFR Inspect result (format {d.get('format')!r})")
-    try:
-        z = np.load(npath, allow_pickle=False)
-        arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"{npath}: cannot be read ({exc}); the session is damaged") from None
-    try:
-        inputs = d["inputs"]
-        cad_info, scan_info = InputInfo(**inputs["cad"]), InputInfo(**inputs["scan"])
-        cad = Mesh(arrays["cad_vertices"], arrays["cad_faces"], Path(cad_info.name).stem)
-        scan = Mesh(arrays["scan_vertices"], arrays["scan_faces"], Path(scan_info.name).stem)
-        aligned = scan.copy(vertices=arrays["aligned_vertices"])
-        simplified = bool(d.get("registration_mesh", {}).get("simplified", False))
-        work = Mesh(arrays["work_vertices"], arrays["work_faces"], f"{scan.name} (simplified)") if simplified else aligned
-        search = SearchResult.from_dict({**d.get("search", {}), **{k: d[k] for k in (
-            "objectives", "parameters", "evaluations", "pareto", "selected", "recommended", "selection_reason",
-            "cancelled")}})
-        members = {int(k[5:]): v for k, v in arrays.items() if k.startswith("eval_")}
-        settings = InspectionSettings.from_dict(d["settings"])
-        alignment = AlignmentResult.from_dict(d["alignment"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise InputError(f"{out}: the saved inspection is incomplete or from another version ({exc})") from None
-    insp = Inspection(
-        settings=settings, cad=cad, scan=scan, cad_info=cad_info, scan_info=scan_info, alignment=alignment,
-        aligned_scan=aligned, work_scan=work, search=search, registered=aligned, criteria=None, defects=None,
-        timing={k: float(v) for k, v in d.get("timing", {}).items()}, member_vertices=members,
-    )
-    if search.selected is not None:
-        show_member(insp, int(search.selected))
-    return insp
+    member = member_result(index, settings=insp.settings, cad=insp.cad, scan=insp.scan,
+                           aligned_scan=insp.aligned_scan, work_scan=insp.work_scan,
+                           member_vertices=insp.member_vertices, cad_query=cad_query, progress=progress,
+                           nominal=insp.cad_info.features)
+    search = dataclasses.replace(insp.search, selected=member.index)
+    return dataclasses.replace(insp, search=search, member=member)

@@ -19,7 +19,7 @@ Modules
 
 Example
 -------
->>> from bofr_core.pipeline import run_inspection, write_outputs
+>>> from bofr_core.pipeline import run_inspection
 >>> from bofr_report import write_report
 >>> insp = run_inspection("cad.ply", "scan.ply")          # doctest: +SKIP
 >>> write_report(insp, "out", operator="J. Doe")          # doctest: +SKIP
@@ -30,9 +30,13 @@ from __future__ import annotations
 import importlib.util
 import time
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Optional
 
 from bofr_core.errors import InputError
+
+if TYPE_CHECKING:
+    from bofr_core.measure.annotations import Annotations
+    from bofr_core.pipeline import Inspection
 
 REQUIRES = {"reportlab": "reportlab", "matplotlib": "matplotlib", "PIL": "pillow", "pyvista": "pyvista"}
 """Import name -> distribution of every package the renderer needs."""
@@ -51,19 +55,20 @@ REPORT_FILES = {"report_pdf": "report.pdf", "report_html": "report.html", "devia
 
 
 def write_report(
-    inspection: Any,
+    inspection: Inspection,
     outdir: Path | str,
     *,
     operator: str = "",
     part_name: Optional[str] = None,
     timings: Optional[dict[str, float]] = None,
+    annotations: Optional[Annotations] = None,
 ) -> dict[str, Path]:
     """Write ``report.pdf``, ``report.html`` and ``deviations.csv`` atomically.
 
     Parameters
     ----------
     inspection : bofr_core.pipeline.Inspection
-        A finished inspection (a member selected, criteria and defects set).
+        A finished inspection: its shown member is reported.
     outdir : path
         Output directory (created if missing).
     operator : str
@@ -74,6 +79,10 @@ def write_report(
         Receives the seconds spent per part: ``data_s``, ``images_3d_s``,
         ``images_plots_s``, ``pdf_s``, ``html_s``, ``csv_s``, ``write_s``,
         ``total_s``.
+    annotations : bofr_core.measure.annotations.Annotations, optional
+        The colour scale, probes and sections to show; default the
+        inspection's requests (``settings.colour_scale``, ``probes``,
+        ``sections``) resolved on its shown member.
 
     Returns
     -------
@@ -87,6 +96,7 @@ def write_report(
         input mesh, or a file cannot be written.
     """
     from bofr_core.files import atomic_write_bytes, atomic_write_text
+    from bofr_core.measure.annotations import resolve
 
     from .deviations import deviations_csv
     from .html import build_html
@@ -106,9 +116,10 @@ def write_report(
             raise InputError(f"refusing to overwrite the input file {p}: choose another output directory")
 
     t0 = time.perf_counter()
-    data = report_data(inspection, operator=operator, part_name=part_name)
+    ann = annotations if annotations is not None else resolve(inspection)
+    data = report_data(inspection, operator=operator, part_name=part_name, annotations=ann)
     tm["data_s"] = time.perf_counter() - t0
-    images = render_images(inspection, n_region_labels=data.n_region_labels, timings=tm)
+    images = render_images(inspection, n_region_labels=data.n_region_labels, timings=tm, annotations=ann)
     t0 = time.perf_counter()
     pdf = build_pdf(data, images)
     tm["pdf_s"] = time.perf_counter() - t0

@@ -50,6 +50,8 @@ def deviations_csv(insp: Any) -> str:
     x, y, z = (v[:, k].tolist() for k in range(3))
     d, s = dev.tolist(), strain.tolist()
     r = ["" if i < 0 else str(i) for i in rid.tolist()]
+    iso = getattr(insp, "isolation", None)  # vertices left out as not the part have no row; index = input's
+    idx = list(range(n)) if iso is None or not iso.n_excluded else iso.part_index.tolist()
     lines = [f"# units: mm; BOFR Inspect {__version__}", ",".join(COLUMNS)]
-    lines += [f"{i},{x[i]!r},{y[i]!r},{z[i]!r},{d[i]!r},{s[i]!r},{r[i]}" for i in range(n)]
+    lines += [f"{idx[i]},{x[i]!r},{y[i]!r},{z[i]!r},{d[i]!r},{s[i]!r},{r[i]}" for i in range(n)]
     return "\n".join(lines) + "\n"

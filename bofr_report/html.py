@@ -84,6 +84,19 @@ def _figure(images: dict[str, bytes], key: str, caption: str, alt: str) -> str:
             f"<figcaption>{escape(caption)}</figcaption></figure>")
 
 
+def annotation_html(data: ReportData, images: dict[str, bytes]) -> list[str]:
+    """The probe table, the cross-section table and one figure per section (when asked for)."""
+    parts = []
+    for t in (data.probes, data.sections):
+        if t is not None:
+            parts += [f'<h3 id="{escape(t.key)}">{escape(t.title)}</h3>', table_html(t)]
+    for i, name in enumerate(data.section_names):
+        key = f"section_{i}"
+        parts += [f"<h3>Section {escape(name)}</h3>",
+                  _figure(images, key, data.captions.get(key, ""), f"cross-section {name}")]
+    return parts
+
+
 def build_html(data: ReportData, images: dict[str, bytes]) -> str:
     """The report as one self-contained HTML document (str).
 
@@ -130,7 +143,9 @@ def build_html(data: ReportData, images: dict[str, bytes]) -> str:
         '<div class="two">',
         _figure(images, "deviation_iso", c["deviation_iso"], "deviation map, isometric view"),
         _figure(images, "histogram", c["histogram"], "deviation histogram"),
-        "</div></section>",
+        "</div>",
+        *annotation_html(data, images),
+        "</section>",
         '<section class="page" id="features"><h2>2 Defect regions</h2>',
         _figure(images, "defects", c["defects"], "defect regions"),
         table_html(data.regions),

@@ -209,9 +209,9 @@ def build_pdf(data: ReportData, images: dict[str, bytes]) -> bytes:
     class Doc(BaseDocTemplate):
         def afterFlowable(self, flowable: Any) -> None:  # noqa: N802 (reportlab API)
             if isinstance(flowable, Paragraph) and getattr(flowable, "_bofr_heading", None):
-                key, text = flowable._bofr_heading
+                key, text, level = flowable._bofr_heading
                 self.canv.bookmarkPage(key)
-                self.canv.addOutlineEntry(text, key, level=0)
+                self.canv.addOutlineEntry(text, key, level=level)
 
     def on_page(canv: Any, doc: Any) -> None:
         canv.saveState()
@@ -254,9 +254,9 @@ def build_pdf(data: ReportData, images: dict[str, bytes]) -> bytes:
                   topPadding=0, bottomPadding=0)
     doc.addPageTemplates([PageTemplate(id="page", frames=[frame], onPage=on_page)])
 
-    def heading(text: str, key: str, style: str = "h1") -> Any:
+    def heading(text: str, key: str, style: str = "h1", level: int = 0) -> Any:
         para = _p(text, st[style])
-        para._bofr_heading = (key, text)
+        para._bofr_heading = (key, text, level)
         return para
 
     story: list[Any] = []
@@ -316,6 +316,18 @@ def build_pdf(data: ReportData, images: dict[str, bytes]) -> bytes:
         row.setStyle(TableStyle([("VALIGN", (0, 0), (-1, -1), "TOP"), ("LEFTPADDING", (0, 0), (-1, -1), 2),
                                  ("RIGHTPADDING", (0, 0), (-1, -1), 2)]))
         story.append(row)
+    # probes and cross-sections (when asked for), under the deviation maps
+    if data.probes is not None:
+        story += [CondPageBreak(40 * mm), heading("Probes", "probes", "h2", level=1)]
+        story += table_flowable(data.probes, width, st)
+    if data.sections is not None:
+        story += [CondPageBreak(40 * mm), heading("Cross-sections", "sections", "h2", level=1)]
+        story += table_flowable(data.sections, width, st)
+    for i, name in enumerate(data.section_names):
+        key = f"section_{i}"
+        if key in images:
+            story += [CondPageBreak(110 * mm), heading(f"Section {name}", key, "h2", level=1),
+                      _image(images[key], width, 100 * mm), _p(data.captions.get(key, ""), st["caption"])]
 
     # ---------------------------------------------------------------- features
     story.append(PageBreak())

@@ -11,12 +11,14 @@ GUI's pyplot backend is not touched).
 
 The deviation scale
 -------------------
-As CAI tools show it: eight bands of width ``tol / 4`` over ``[-tol, +tol]``,
-green inside the tolerance zone ``+-tol / 2`` (a darker green in its central
-half), light blue then blue below it, yellow then orange above it, navy below
-``-tol`` and red above ``+tol``. The scan's outer edge is drawn as a thick line
-coloured by the in-plane contour deviation on the same scale, the CAD contour
-as a thin black line.
+The one :class:`~bofr_core.measure.colour_scale.ColourScale` the GUI draws
+with too (``fill_lookup_table``): by default the tolerance preset, eight
+bands of ``tol / 4`` over ``[-tol, +tol]``, green inside the zone
+``+-tol / 2``; or the scale the inspection's settings ask for (``--scale``,
+``--scale-range``, ``--scale-step``). The scan's outer edge is drawn as a
+thick line coloured by the in-plane contour deviation on the same scale, the
+CAD contour as a thin black line; probes are numbered callouts, section
+planes dark lines named at their start.
 """
 from __future__ import annotations
 
@@ -29,21 +31,16 @@ from typing import Any, Iterator, Optional
 
 import numpy as np
 
-IMAGE_KEYS = ("deviation_top", "deviation_iso", "histogram", "strain", "defects", "pareto")
-"""Every image :func:`render_images` returns, in report order."""
+from bofr_core.measure.annotations import Annotations, resolve
+from bofr_core.measure.colour_scale import ColourScale, fill_lookup_table
 
-BAND_COLORS = (
-    "#1f4fd1",  # [-tol, -3/4 tol]
-    "#45b4ef",  # [-3/4, -1/2]
-    "#52c28c",  # [-1/2, -1/4]  in tolerance (negative side)
-    "#2b9e3e",  # [-1/4, 0]     in tolerance
-    "#2b9e3e",  # [0, 1/4]      in tolerance
-    "#9acd32",  # [1/4, 1/2]    in tolerance (positive side)
-    "#ffd21f",  # [1/2, 3/4]
-    "#ff8c1a",  # [3/4, 1]
-)
-BELOW_COLOR = "#141f6e"
-ABOVE_COLOR = "#d62728"
+IMAGE_KEYS = ("deviation_top", "deviation_iso", "histogram", "strain", "defects", "pareto")
+"""The images :func:`render_images` always returns, in report order (then
+``section_0``, ``section_1``... for the requested cross-sections)."""
+PROBE_COLOR = "#202020"
+SECTION_COLOR = "#3d2b1f"
+
+ZONE_GREEN = "#2b9e3e"
 REGION_IN_COLOR = "#ffa726"
 REGION_OUT_COLOR = "#d62728"
 SURFACE_GREY = "#d9d9d9"
@@ -55,35 +52,11 @@ WINDOW_3D = (1500, 1000)
 
 
 # =========================================================================== colours
-def band_color(values: np.ndarray, tolerance: float) -> list[str]:
-    """Colour of the deviation band of each value (same scale as the 3D maps).
+def deviation_lut(scale: ColourScale) -> Any:
+    """The pyvista lookup table of a colour scale (the GUI builds the same)."""
+    import pyvista as pv
 
-    Parameters
-    ----------
-    values : ndarray, shape (k,)
-        Signed deviations, mm.
-    tolerance : float
-        Profile tolerance range, mm.
-
-    Returns
-    -------
-    list of str
-        Hex colours.
-    """
-    v = np.asarray(values, dtype=np.float64)
-    idx = np.floor((v + tolerance) / (tolerance / 4.0)).astype(np.int64)
-    out = []
-    for i in idx:
-        out.append(BELOW_COLOR if i < 0 else ABOVE_COLOR if i >= len(BAND_COLORS) else BAND_COLORS[i])
-    return out
-
-
-def deviation_cmap() -> Any:
-    """The banded diverging colormap (matplotlib ``ListedColormap``, 8 colours)."""
-    from matplotlib.colors import ListedColormap
-
-    return ListedColormap(list(BAND_COLORS), name="bofr_deviation").with_extremes(under=BELOW_COLOR,
-                                                                                   over=ABOVE_COLOR)
+    return fill_lookup_table(pv.LookupTable(), scale)
 
 
 def crop_white(rgb: np.ndarray, pad: int = 12) -> np.ndarray:
@@ -209,7 +182,23 @@ def _label(pl: Any, pts: np.ndarray, texts: list[str], color: str, font: int = 3
     )
 
 
-def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D) -> dict[str, bytes]:
+def _segments_poly(segments: np.ndarray) -> Any:
+    """Line segments, shape (k, 2, 3), as one pyvista PolyData."""
+    import pyvista as pv
+
+    k = len(segments)
+    lines = np.c_[np.full(k, 2), 2 * np.arange(k), 2 * np.arange(k) + 1].ravel()
+    return pv.PolyData(np.asarray(segments, dtype=np.float64).reshape(-1, 3), lines=lines)
+
+
+def probe_labels(probes: list[dict[str, Any]]) -> tuple[np.ndarray, list[str]]:
+    """Callout anchors (the snapped points) and texts ``1 +0.012`` of the probes, numbered from 1."""
+    pts = np.array([p["snapped"] for p in probes], dtype=np.float64).reshape(-1, 3)
+    return pts, [f"{i} {float(p['deviation']):+.3f}" for i, p in enumerate(probes, start=1)]
+
+
+def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D,
+              annotations: Optional[Annotations] = None) -> dict[str, bytes]:
     """The four 3D images of an inspection (PNG bytes), through one offscreen Plotter.
 
     Parameters
@@ -219,6 +208,8 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
         Callouts for at most this many defect regions (the largest |peak|).
     window_size : (int, int)
         Pixels (width, height).
+    annotations : Annotations, optional
+        Colour scale, probes and sections (default: the inspection's requests resolved).
 
     Returns
     -------
@@ -227,6 +218,7 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
     """
     import pyvista as pv
 
+    ann = annotations if annotations is not None else resolve(insp)
     df = insp.defects
     tol = float(insp.settings.tolerance)
     reg = insp.registered
@@ -255,9 +247,12 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
         outline.points = outline.points + lift
     if edge is not None:
         edge.points = edge.points + lift
-    cmap = deviation_cmap()
-    common = dict(cmap=cmap, clim=(-tol, tol), n_colors=len(BAND_COLORS), below_color=BELOW_COLOR,
-                  above_color=ABOVE_COLOR, lighting=False)
+    # named a little inside the part, clear of the edge zones' labels
+    traces = [(sec.name, _segments_poly(sec.cad_segments + 2.0 * lift),
+               sec.cad_points[sec.s.size // 20] + 2.0 * lift) for sec in ann.sections if sec.s.size]
+    scale = ann.scale
+    common = dict(cmap=deviation_lut(scale), clim=(scale.low, scale.high), lighting=False)
+    bar = _scalar_bar("Deviation (mm)", scale.label_format(), scale.label_count())
     out: dict[str, bytes] = {}
     with _headless_gl():
         # An explicit theme: the GUI may have changed pyvista's global one.
@@ -277,12 +272,16 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
                 pl.suppress_rendering = True
 
         def base_deviation() -> None:
-            pl.add_mesh(surf, scalars="deviation", scalar_bar_args=_scalar_bar("Deviation (mm)", "%+.3f", 9),
-                        **common)
+            pl.add_mesh(surf, scalars="deviation", scalar_bar_args=bar, **common)
             if edge is not None:
                 pl.add_mesh(edge, scalars="contour_deviation", line_width=7, show_scalar_bar=False, **common)
             if outline.n_points:
                 pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
+            for name, poly, start in traces:
+                pl.add_mesh(poly, color=SECTION_COLOR, line_width=4, lighting=False)
+                _label(pl, start[None], [name], SECTION_COLOR, font=26)
+            if ann.probes:
+                _label(pl, *probe_labels(ann.probes), PROBE_COLOR, font=26)
 
         # deviation, top view, with hole and zone callouts
         base_deviation()
@@ -366,6 +365,8 @@ def _fig_png(fig: Any) -> bytes:
 def pareto_png(insp: Any) -> bytes:
     """The search's objective space: every evaluation coloured by QoS, the
     front as a line, the selected member ringed (PNG bytes)."""
+    from bofr_core.search import CRITERIA_RESOLUTION
+
     from .tables import CRITERION_LABELS
 
     sr = insp.search
@@ -404,6 +405,11 @@ def pareto_png(insp: Any) -> bytes:
         v = np.asarray(values)
         if v.size >= 2 and np.all(v > 0) and v.max() / v.min() > 30:
             setter("log")
+        elif v.size:  # a span below the criterion's resolution is drawn as one value, not stretched
+            res = CRITERIA_RESOLUTION.get(axis_name, 0.0)
+            if v.max() - v.min() < res:
+                mid = 0.5 * (v.max() + v.min())
+                (ax.set_xlim if setter == ax.set_xscale else ax.set_ylim)(mid - 0.6 * res, mid + 0.6 * res)
     ax.set_xlabel(CRITERION_LABELS.get(ox, ox), fontsize=9)
     ax.set_ylabel(CRITERION_LABELS.get(oy, oy), fontsize=9)
     ax.tick_params(labelsize=7.5)
@@ -416,8 +422,10 @@ def pareto_png(insp: Any) -> bytes:
     return _fig_png(fig)
 
 
-def histogram_png(insp: Any) -> bytes:
-    """Histogram of the signed surface deviation with the tolerance zone (PNG bytes)."""
+def histogram_png(insp: Any, scale: Optional[ColourScale] = None) -> bytes:
+    """Histogram of the signed surface deviation with the tolerance zone, bars
+    coloured on the maps' scale (PNG bytes)."""
+    scale = scale if scale is not None else resolve(insp).scale
     dev = np.asarray(insp.defects.deviation, dtype=np.float64)
     dev = dev[np.isfinite(dev)]
     tol = float(insp.settings.tolerance)
@@ -431,7 +439,7 @@ def histogram_png(insp: Any) -> bytes:
         edges = np.linspace(lo, hi, 61)
         counts, _ = np.histogram(dev, bins=edges)
         centers = 0.5 * (edges[:-1] + edges[1:])
-        ax.bar(centers, counts, width=np.diff(edges), color=band_color(centers, tol), edgecolor="0.3",
+        ax.bar(centers, counts, width=np.diff(edges), color=scale.hex_colours(centers), edgecolor="0.3",
                linewidth=0.3, align="center")
         log_y = counts.max() > 0.6 * counts.sum()  # one bin holds most: show the tails too
         if log_y:
@@ -452,7 +460,7 @@ def histogram_png(insp: Any) -> bytes:
         ax.text(0.02, 0.97, s, transform=ax.transAxes, va="top", ha="left", fontsize=7.5, family="monospace",
                 bbox=dict(boxstyle="round", fc="white", ec="0.7"))
     if lines_shown:
-        ax.axvspan(-half, half, color=BAND_COLORS[3], alpha=0.10, lw=0)
+        ax.axvspan(-half, half, color=ZONE_GREEN, alpha=0.10, lw=0)
         for xv in (-half, half):
             ax.axvline(xv, ls="--", color="black", lw=1.0)
         ax.text(half, 1.0, f" +{half:.3f}", transform=ax.get_xaxis_transform(), fontsize=7.5, va="bottom")
@@ -466,8 +474,9 @@ def histogram_png(insp: Any) -> bytes:
 
 
 def render_images(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D,
-                  timings: Optional[dict[str, float]] = None) -> dict[str, bytes]:
-    """Every report image (keys :data:`IMAGE_KEYS`) as PNG bytes.
+                  timings: Optional[dict[str, float]] = None,
+                  annotations: Optional[Annotations] = None) -> dict[str, bytes]:
+    """Every report image (keys :data:`IMAGE_KEYS`, then ``section_<i>``) as PNG bytes.
 
     Parameters
     ----------
@@ -478,16 +487,23 @@ def render_images(insp: Any, *, n_region_labels: int = 15, window_size: tuple[in
         Pixels of the 3D images.
     timings : dict, optional
         Receives ``images_3d_s`` and ``images_plots_s``.
+    annotations : Annotations, optional
+        Colour scale, probes, sections (default: the inspection's requests resolved).
     """
     import time
 
+    from .section_figure import section_png
+
+    ann = annotations if annotations is not None else resolve(insp)
     t0 = time.perf_counter()
-    imgs = render_3d(insp, n_region_labels=n_region_labels, window_size=window_size)
+    imgs = render_3d(insp, n_region_labels=n_region_labels, window_size=window_size, annotations=ann)
     t1 = time.perf_counter()
-    imgs["histogram"] = histogram_png(insp)
+    imgs["histogram"] = histogram_png(insp, ann.scale)
     imgs["pareto"] = pareto_png(insp)
+    for i, sec in enumerate(ann.sections):
+        imgs[f"section_{i}"] = section_png(sec, ann.scale)
     t2 = time.perf_counter()
     if timings is not None:
         timings["images_3d_s"] = t1 - t0
         timings["images_plots_s"] = t2 - t1
-    return {k: imgs[k] for k in IMAGE_KEYS}
+    return {k: imgs[k] for k in IMAGE_KEYS + tuple(f"section_{i}" for i in range(len(ann.sections)))}

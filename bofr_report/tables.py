@@ -22,6 +22,11 @@ Verdict rules (all lengths in mm, ``tol`` = the profile tolerance range)
 
 The part passes when no feature is out of tolerance. A cancelled search makes
 the verdict *provisional* (it is shown, but from a partial search).
+
+Why one module of ~600 lines: one small function per table over the same
+:class:`Table` and formatting helpers; while issue 12's colour scale, probes
+and sections and issue 14's inspection result are added to it, a split by
+report section would collide with them, so it waits until they have landed.
 """
 from __future__ import annotations
 
@@ -30,12 +35,17 @@ import platform
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional, Sequence
+from typing import TYPE_CHECKING, Optional, Sequence
 
 import numpy as np
 
 from bofr_core import __version__
 from bofr_core.registration import METHODS
+
+if TYPE_CHECKING:
+    from bofr_core.measure import DefectReport
+    from bofr_core.measure.annotations import Annotations
+    from bofr_core.pipeline import Inspection
 
 
 def _method_description(name: str) -> str:
@@ -49,6 +59,7 @@ CRITERION_LABELS = {
     "strain": "Strain (dimensionless)",
     "stretch": "Stretch (mm)",
     "qos": "QoS (% of vertices beyond the noise)",
+    "fit": "Robust fit distance (mm)",
 }
 
 
@@ -233,6 +244,10 @@ class ReportData:
     warnings : list of str
     captions : dict
         Image key -> caption.
+    probes, sections : Table or None
+        The probe callouts and the cross-sections (None: none requested).
+    section_names : list of str
+        Name of each ``section_<i>`` image.
     """
 
     title: str
@@ -255,10 +270,9 @@ class ReportData:
     warnings: list[str]
     captions: dict[str, str]
     n_region_labels: int = 15
-
-    @property
-    def feature_tables(self) -> list[Table]:
-        return [self.holes, self.contours, self.regions]
+    probes: Optional[Table] = None
+    sections: Optional[Table] = None
+    section_names: list[str] = field(default_factory=list)
 
 
 # =========================================================================== verdict
@@ -267,7 +281,7 @@ def region_out_of_tolerance(peak: float, tolerance: float) -> bool:
     return bool(math.isfinite(peak) and abs(peak) > 0.5 * tolerance)
 
 
-def verdict(insp: Any) -> Verdict:
+def verdict(insp: Inspection) -> Verdict:
     """Pass/fail of an inspection against its tolerance (module docstring rules).
 
     Parameters
@@ -315,7 +329,7 @@ def summary_table(v: Verdict) -> Table:
     )
 
 
-def hole_table(df: Any) -> Table:
+def hole_table(df: DefectReport) -> Table:
     """Holes: nominal and measured centre, diameters, position deviation, pass/fail."""
     rows, status = [], []
     for h in df.holes:
@@ -344,7 +358,7 @@ def hole_table(df: Any) -> Table:
     )
 
 
-def contour_table(df: Any) -> Table:
+def contour_table(df: DefectReport) -> Table:
     """Contour zones: in-plane edge deviation statistics, pass/fail."""
     rows, status = [], []
     for z in df.contours:
@@ -364,7 +378,7 @@ def contour_table(df: Any) -> Table:
     )
 
 
-def region_table(df: Any, tolerance: float) -> Table:
+def region_table(df: DefectReport, tolerance: float) -> Table:
     """Defect regions (ESD outliers): size, peak, location, strain, within/beyond +-tol/2."""
     rows, status = [], []
     for r in df.regions:
@@ -389,7 +403,7 @@ def region_table(df: Any, tolerance: float) -> Table:
     )
 
 
-def surface_table(insp: Any) -> Table:
+def surface_table(insp: Inspection) -> Table:
     """Deviation statistics of the registered surface."""
     df = insp.defects
     s = df.surface_stats()
@@ -409,7 +423,7 @@ def surface_table(insp: Any) -> Table:
     return Table("surface", "Surface deviation", ["Quantity", "Value"], rows, align=["l", "r"], widths=[2.2, 1.2])
 
 
-def header_table(insp: Any, part_name: str, operator: str, created: str) -> Table:
+def header_table(insp: Inspection, part_name: str, operator: str, created: str) -> Table:
     import sys
 
     rows = [
@@ -428,7 +442,7 @@ def header_table(insp: Any, part_name: str, operator: str, created: str) -> Tabl
     return Table("header", "Inspection", ["Item", "Value"], rows, widths=[1.0, 4.0])
 
 
-def inputs_table(insp: Any) -> Table:
+def inputs_table(insp: Inspection) -> Table:
     rows = []
     for role, info in (("CAD", insp.cad_info), ("Scan", insp.scan_info)):
         rows.append([role, info.path or info.name, f"{info.n_vertices} / {info.n_faces}", info.sha256 or "n/a"])
@@ -436,7 +450,7 @@ def inputs_table(insp: Any) -> Table:
                  widths=[0.45, 2.3, 1.0, 3.65])
 
 
-def settings_table(insp: Any) -> Table:
+def settings_table(insp: Inspection, extra_rows: Sequence[list[str]] = ()) -> Table:
     s = insp.settings
     rows = [
         ["Method", s.method],
@@ -444,7 +458,7 @@ def settings_table(insp: Any) -> Table:
         ["Profile tolerance (mm)", f"{s.tolerance:.3f}"],
         ["Scanner noise / QoS threshold (mm)", f"{s.noise:.3f}"],
         ["Seed", str(s.seed)],
-        ["Rigid pre-alignment", "yes" if s.align else "no"],
+        ["Rigid pre-alignment", getattr(s, "alignment", "best-fit") if s.align else "none"],
         ["Scan simplified above (triangles)", str(s.max_scan_triangles)],
         ["Outlier test significance alpha", f"{s.alpha:g}"],
         ["Elastic limit", (f"yes (yield {s.yield_strength_mpa:g} MPa, E {s.youngs_modulus_mpa:g} MPa)"
@@ -457,10 +471,11 @@ def settings_table(insp: Any) -> Table:
         rows.append(["Member chosen by the user", f"evaluation {s.select}"])
     for k, (lo, hi) in sorted(s.bounds.items()):
         rows.append([f"Search bounds of {k}", f"{lo:g} .. {hi:g}"])
+    rows += [list(r) for r in extra_rows]
     return Table("settings", "Settings", ["Setting", "Value"], rows, widths=[2.0, 2.0])
 
 
-def registration_table(insp: Any) -> Table:
+def registration_table(insp: Inspection) -> Table:
     """The method's parameters and the selected member's registration figures."""
     sr = insp.search
     ev = sr.evaluations[insp.selected]
@@ -496,16 +511,22 @@ def registration_table(insp: Any) -> Table:
          "simplified scan" if insp.work_scan is not insp.aligned_scan else "the scan as read"],
     ]
     al = insp.alignment
-    if getattr(al, "hypotheses", None):
+    if getattr(al, "hypotheses", None) and getattr(al, "method", "best-fit") != "none":
         rows.append(["Rigid pre-alignment score (mm)", fmt_g(al.score),
                      f"rms {fmt_g(getattr(al, 'rms_mm', float('nan')))} mm; runner-up "
                      f"{fmt_g(al.runner_up_score)} mm" + (" (AMBIGUOUS)" if al.ambiguous else "")])
+        if getattr(al, "datums", None):  # a datum alignment after that best fit
+            res = al.residuals
+            rows.append([f"Datum alignment {al.spec}", f"residual {fmt_g(res.get('max_mm'))} mm",
+                         f"datums {', '.join(str(d['name']) for d in al.datums)}; "
+                         f"{fmt_g(res.get('from_best_fit_mm'))} mm RMS, {fmt_g(res.get('from_best_fit_deg'))}° "
+                         "from the best fit"])
     else:
         rows.append(["Rigid pre-alignment", "none", "the scan was used in its own frame"])
     return Table("registration", "Registration", ["Quantity", "Value", "Note"], rows, widths=[1.5, 1.5, 3.4])
 
 
-def evaluations_table(insp: Any) -> Table:
+def evaluations_table(insp: Inspection) -> Table:
     """Every evaluation of the search (front and selection marked)."""
     sr = insp.search
     names = list(sr.evaluations[insp.selected].params) if sr.evaluations else []
@@ -528,7 +549,7 @@ def evaluations_table(insp: Any) -> Table:
     )
 
 
-def captions(insp: Any, n_labels: int) -> dict[str, str]:
+def captions(insp: Inspection, n_labels: int) -> dict[str, str]:
     tol = float(insp.settings.tolerance)
     half = 0.5 * tol
     n_reg = len(insp.defects.regions)
@@ -551,19 +572,20 @@ def captions(insp: Any, n_labels: int) -> dict[str, str]:
     }
 
 
-def default_part_name(insp: Any) -> str:
+def default_part_name(insp: Inspection) -> str:
     """The CAD file's stem (the nominal names the part)."""
     return Path(insp.cad_info.name or insp.cad.name or "part").stem
 
 
-def report_data(insp: Any, *, operator: str = "", part_name: Optional[str] = None,
-                created: Optional[str] = None, n_region_labels: int = 15) -> ReportData:
+def report_data(insp: Inspection, *, operator: str = "", part_name: Optional[str] = None,
+                created: Optional[str] = None, n_region_labels: int = 15,
+                annotations: Optional[Annotations] = None) -> ReportData:
     """All the report's text and tables from an inspection.
 
     Parameters
     ----------
     insp : bofr_core.pipeline.Inspection
-        A finished inspection (``criteria`` and ``defects`` set).
+        A finished inspection: its shown member is reported.
     operator : str
         Operator name printed in the header (blank line when empty).
     part_name : str, optional
@@ -572,17 +594,20 @@ def report_data(insp: Any, *, operator: str = "", part_name: Optional[str] = Non
         Date shown; default now (local time, ISO 8601).
     n_region_labels : int
         Defect regions labelled in the defects image.
+    annotations : Annotations, optional
+        The colour scale, probes and sections shown (captions and tables).
 
     Returns
     -------
     ReportData
     """
-    if insp.criteria is None or insp.defects is None or insp.selected is None:
-        raise ValueError("the inspection has no selected member: nothing to report")
+    from .annotations import annotation_parts
+
     part = part_name if part_name else default_part_name(insp)
     when = created or time.strftime("%Y-%m-%d %H:%M:%S %z")
     v = verdict(insp)
     df = insp.defects
+    extra = annotation_parts(annotations, float(insp.settings.tolerance))
     return ReportData(
         title="Dimensional inspection report",
         part_name=part,
@@ -593,7 +618,7 @@ def report_data(insp: Any, *, operator: str = "", part_name: Optional[str] = Non
         verdict=v,
         header=header_table(insp, part, operator, when),
         inputs=inputs_table(insp),
-        settings=settings_table(insp),
+        settings=settings_table(insp, extra["settings_rows"]),
         summary=summary_table(v),
         surface=surface_table(insp),
         holes=hole_table(df),
@@ -602,6 +627,9 @@ def report_data(insp: Any, *, operator: str = "", part_name: Optional[str] = Non
         registration=registration_table(insp),
         evaluations=evaluations_table(insp),
         warnings=list(insp.warnings),
-        captions=captions(insp, n_region_labels),
+        captions={**captions(insp, n_region_labels), **extra["captions"]},
         n_region_labels=n_region_labels,
+        probes=extra["probes"],
+        sections=extra["sections"],
+        section_names=[sec.name for sec in annotations.sections] if annotations is not None else [],
     )

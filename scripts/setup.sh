@@ -30,6 +30,6 @@ stamp=.venv/.bofr-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   echo "setup: installing BOFR Inspect and its dependencies into .venv (a few minutes the first time)" >&2
   .venv/bin/python -m pip install -q --upgrade pip
-  .venv/bin/python -m pip install -q -e ".[gui,report,test]"
+  .venv/bin/python -m pip install -q -e ".[gui,report,cad,batch,test]"
   touch "$stamp"
 fi

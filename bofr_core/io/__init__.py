@@ -41,9 +41,11 @@ from ._validate import _assemble
 from ._vtk import _read_vtk
 from ._vtp import _read_vtp
 from ._write import write_mesh
+from ._points import POINT_FORMATS, is_point_cloud, read_points, write_points  # point-cloud scans
 
 __all__ = ["read_mesh", "write_mesh", "ValidationReport", "READ_FORMATS", "WRITE_FORMATS",
-           "MIN_SIZE_MM", "MAX_SIZE_MM", "MAX_COORD_MM", "MAX_FILE_BYTES"]
+           "MIN_SIZE_MM", "MAX_SIZE_MM", "MAX_COORD_MM", "MAX_FILE_BYTES",
+           "POINT_FORMATS", "is_point_cloud", "read_points", "write_points"]
 
 _READERS = {"stl": _read_stl, "off": _read_off, "ply": _read_ply, "obj": _read_obj,
             "vtk": _read_vtk, "vtp": _read_vtp}

@@ -30,7 +30,7 @@ from .contours import (
     measure_contour,
 )
 from .deviation import OVERHANG_RATIO, SurfaceDeviation, surface_deviation
-from .holes import CircleFit, HoleResult, fit_circle_2d, fit_circle_3d, measure_holes
+from .holes import CircleFit, HoleResult, NominalHole, fit_circle_2d, fit_circle_3d, measure_holes
 from .outliers import DefectRegion, defect_regions, generalized_esd
 from .report import DefectReport, identify_defects
 
@@ -44,6 +44,7 @@ __all__ = [
     "DefectRegion",
     "DefectReport",
     "HoleResult",
+    "NominalHole",
     "SurfaceDeviation",
     "Zone",
     "ZoneResult",

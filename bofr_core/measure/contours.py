@@ -48,6 +48,11 @@ class Zone:
         the polyline.
     width : float
         Capture distance for ``polyline``, mm.
+    shape, center, radius, axis, source
+        Set on the *nominal* edge zones given to :func:`measure_contour`
+        (``nominal_zones``, e.g. one per B-rep edge): ``"line"``, ``"arc"`` or
+        ``"curve"``; an arc's exact centre (3,), radius (mm) and unit plane
+        normal (3,); where the zone came from (``"brep"``).
     """
 
     name: str
@@ -55,6 +60,11 @@ class Zone:
     arc_interval: Optional[tuple[float, float]] = None
     polyline: Optional[np.ndarray] = None
     width: float = 1.0
+    shape: str = ""
+    center: Optional[np.ndarray] = None
+    radius: Optional[float] = None
+    axis: Optional[np.ndarray] = None
+    source: str = ""
 
 
 ZoneSpec = Union[Zone, tuple, dict]
@@ -121,8 +131,11 @@ class ZoneResult:
     start, end : ndarray, shape (3,)
         First and last point of the zone along the contour.
     shape : str
-        ``"line"`` or ``"arc"`` for automatic zones (see :func:`contour_breaks`),
-        ``""`` for user zones.
+        ``"line"`` or ``"arc"`` for automatic zones (see :func:`contour_breaks`;
+        ``"curve"`` too for nominal edge zones), ``""`` for user zones.
+    source : str
+        Where the nominal contour came from: ``"mesh"`` (the CAD mesh's
+        corners and arcs) or that of the nominal zones (``"brep"``).
     """
 
     name: str
@@ -139,6 +152,7 @@ class ZoneResult:
     start: np.ndarray
     end: np.ndarray
     shape: str = ""
+    source: str = "mesh"
 
 
 @dataclass
@@ -257,7 +271,8 @@ def _segment_curvature(a: np.ndarray, seg_m: np.ndarray, corners: np.ndarray) ->
 
 
 def _zone_stats(name: str, kind: str, segs: np.ndarray, point_seg: np.ndarray, dev: np.ndarray,
-                scan_ids: np.ndarray, cc: "_CadContour", tolerance: float, shape: str = "") -> ZoneResult:
+                scan_ids: np.ndarray, cc: "_CadContour", tolerance: float, shape: str = "",
+                source: str = "mesh") -> ZoneResult:
     """Statistics of the points assigned to the zone's CAD segments ``segs``."""
     inz = np.isin(point_seg, segs)
     d = dev[inz]
@@ -268,7 +283,7 @@ def _zone_stats(name: str, kind: str, segs: np.ndarray, point_seg: np.ndarray, d
         mean = med = lo = hi = float("nan")
         ok = False
     return ZoneResult(name, kind, int(d.size), mean, med, lo, hi, ok, scan_ids[inz], segs,
-                      float(cc.seg_len[segs].sum()), cc.a[segs[0]].copy(), cc.b[segs[-1]].copy(), shape)
+                      float(cc.seg_len[segs].sum()), cc.a[segs[0]].copy(), cc.b[segs[-1]].copy(), shape, source)
 
 
 @dataclass
@@ -360,6 +375,34 @@ class _CadContour:
         return [(name, segs.astype(np.int64), "arc" if seg_curved[int(segs[0])] else "line")
                 for name, segs in groups]
 
+    def nominal_zones(self, zones: Sequence[Zone]) -> list[tuple[str, np.ndarray, Zone]]:
+        """Nominal edge zones in contour order, named ``E1``, ``E2``... like the
+        automatic ones; each CAD contour segment must be in exactly one."""
+        found = sorted(((self.zone_segments(z), z) for z in zones), key=lambda t: int(t[0][0]))
+        count = np.bincount(np.concatenate([segs for segs, _ in found]), minlength=len(self.loop))
+        if np.any(count != 1):
+            bad = np.nonzero(count != 1)[0]
+            raise InputError(f"the nominal contour zones do not cover the CAD outer contour once each "
+                             f"({len(bad)} segments covered {sorted(set(count[bad].tolist()))} times); "
+                             "the features do not belong to this CAD mesh")
+        return [(f"E{i + 1}", segs, z) for i, (segs, z) in enumerate(found)]
+
+    def exact_arc_deviation(self, p: np.ndarray, seg: np.ndarray, dev: np.ndarray,
+                            arcs: Sequence[tuple[np.ndarray, Zone]]) -> None:
+        """Replace ``dev`` in place, for points on the segments of nominal arcs,
+        by their in-plane distance to that exact circle (+ outward)."""
+        for segs, z in arcs:
+            on = np.isin(seg, segs)
+            if not np.any(on):
+                continue
+            c = np.asarray(z.center, dtype=np.float64)
+            ax = unit(np.asarray(z.axis, dtype=np.float64)[None])[0]
+            q = p[on] - c
+            r_p = np.linalg.norm(q - np.outer(q @ ax, ax), axis=1)
+            mid = 0.5 * (self.a[segs[0]] + self.b[segs[0]])
+            convex = float((mid - c) @ self.seg_m[segs[0]]) > 0  # the centre is on the material side
+            dev[on] = (r_p - float(z.radius)) if convex else (float(z.radius) - r_p)
+
     def zone_segments(self, z: Zone) -> np.ndarray:
         """Segments of a user zone, in contour order (wrapping past the start)."""
         s_count = len(self.loop)
@@ -409,6 +452,7 @@ def measure_contour(
     zones: Optional[Iterable[ZoneSpec]] = None,
     corner_angle: float = DEFAULT_CORNER_ANGLE_DEG,
     arc_correction: bool = True,
+    nominal_zones: Optional[Sequence[ZoneSpec]] = None,
     _boundary: Optional[BoundaryModel] = None,
 ) -> Optional[ContourProfile]:
     """Contour profile of REG's outer boundary against the CAD outer contour.
@@ -428,6 +472,11 @@ def measure_contour(
     arc_correction : bool
         Measure against circular arcs through the CAD contour vertices where
         the contour is curved, instead of against its chords (see Notes).
+    nominal_zones : sequence of Zone, optional
+        The contour's nominal edges (e.g. one per B-rep edge, with ``shape``
+        and, for arcs, the exact circle): they replace the automatic zones, and
+        the arcs are measured against their exact circles instead of circles
+        estimated from the mesh.
 
     Returns
     -------
@@ -450,11 +499,22 @@ def measure_contour(
     p = registered.vertices[r_loop]
     seg, q, dev = cc.deviation(p)
     corners = contour_corners(cc.a, corner_angle)
-    if arc_correction:
-        cc.arc_deviation(p, seg, dev, corners)
-    results = [_zone_stats(name, "auto", segs, seg, dev, r_loop, cc, tolerance, shape)
-               for name, segs, shape in cc.auto_zones(corner_angle)]
+    if nominal_zones is not None:
+        edges = cc.nominal_zones([_coerce_zone(z) for z in nominal_zones])
+        source = (edges[0][2].source or "nominal") if edges else "mesh"
+        if arc_correction:
+            cc.exact_arc_deviation(p, seg, dev, [(segs, z) for _, segs, z in edges
+                                                 if z.shape == "arc" and z.center is not None])
+        results = [_zone_stats(name, "auto", segs, seg, dev, r_loop, cc, tolerance, z.shape, z.source or "nominal")
+                   for name, segs, z in edges]
+    else:
+        source = "mesh"
+        if arc_correction:
+            cc.arc_deviation(p, seg, dev, corners)
+        results = [_zone_stats(name, "auto", segs, seg, dev, r_loop, cc, tolerance, shape)
+                   for name, segs, shape in cc.auto_zones(corner_angle)]
     for zs in zones or ():
         z = _coerce_zone(zs)
-        results.append(_zone_stats(z.name, "user", cc.zone_segments(z), seg, dev, r_loop, cc, tolerance))
+        results.append(_zone_stats(z.name, "user", cc.zone_segments(z), seg, dev, r_loop, cc, tolerance,
+                                   source=source))
     return ContourProfile(cc.loop, corners, r_loop, dev, q, seg, results)

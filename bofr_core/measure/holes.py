@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Optional, Sequence
 
 import numpy as np
 from scipy.optimize import least_squares
@@ -127,6 +127,32 @@ def fit_circle_3d(
     return CircleFit(o + c2[0] * u + c2[1] * v, r, n, rms, len(pts))
 
 
+@dataclass(frozen=True)
+class NominalHole:
+    """A nominal hole given exactly (e.g. from the B-rep, :mod:`bofr_core.brep`)
+    instead of circle-fitted to the CAD mesh's boundary loop.
+
+    Attributes
+    ----------
+    center : ndarray, shape (3,)
+        Centre, mm.
+    radius : float
+        Radius, mm.
+    axis : ndarray, shape (3,)
+        Unit axis (the normal of the plane the position is measured in).
+    loop : ndarray of int64, optional
+        The hole's boundary loop on the CAD mesh (for display), ordered.
+    source : str
+        Where it came from, recorded with the result (``"brep"``).
+    """
+
+    center: np.ndarray
+    radius: float
+    axis: np.ndarray
+    loop: Optional[np.ndarray] = None
+    source: str = "brep"
+
+
 def _ring(mesh: Mesh, seeds: np.ndarray, k: int) -> np.ndarray:
     """Vertices within ``k`` edges of ``seeds`` (seeds included), ascending."""
     mask = np.zeros(mesh.n_vertices, dtype=bool)
@@ -170,6 +196,9 @@ class HoleResult:
         No REG loop matched.
     fit_rms, nominal_fit_rms : float
         RMS radial residual of the measured / nominal circle fits, mm.
+    source : str
+        Where the nominal came from: ``"mesh"`` (fitted to the CAD mesh's
+        loop) or that of the :class:`NominalHole` (``"brep"``).
     """
 
     name: str
@@ -187,6 +216,7 @@ class HoleResult:
     missing: bool
     fit_rms: float
     nominal_fit_rms: float
+    source: str = "mesh"
 
 
 def measure_holes(
@@ -196,6 +226,7 @@ def measure_holes(
     position_tolerance: float = DEFAULT_TOLERANCE_MM,
     match_radius: Optional[float] = None,
     ring: int = 2,
+    nominal_holes: Optional[Sequence[NominalHole]] = None,
 ) -> list[HoleResult]:
     """Find the CAD holes, match them on REG and measure their position.
 
@@ -212,6 +243,9 @@ def measure_holes(
         default ``max(nominal radius, position_tolerance)`` per hole.
     ring : int
         Rings of surface vertices around a loop used to fit its plane.
+    nominal_holes : sequence of NominalHole, optional
+        The nominal holes, exactly: then no CAD loop is fitted, and each
+        position is measured in the plane normal to the given axis.
 
     Returns
     -------
@@ -226,18 +260,26 @@ def measure_holes(
     each REG loop at most once.
     """
     cv, rv = cad.vertices, registered.vertices
-    c_outer = outer_index(cad)
-    if c_outer is None:
-        return []
-    c_holes = [lp for i, lp in enumerate(cad.boundary_loops) if i != c_outer and len(lp) >= 3]
-    if not c_holes:
-        return []
-    cad_vn = cad.vertex_normals()
-    nominal = []
-    for lp in c_holes:
-        ref = cad_vn[lp].sum(axis=0)
-        fit = fit_circle_3d(cv[lp], cv[_ring(cad, lp, ring)], ref)
-        nominal.append((lp, fit, loop_perimeter(cv, lp)))
+    if nominal_holes is not None:
+        nominal = [(np.zeros(0, np.int64) if h.loop is None else np.asarray(h.loop, dtype=np.int64),
+                    CircleFit(np.asarray(h.center, dtype=np.float64), float(h.radius),
+                              np.asarray(h.axis, dtype=np.float64), 0.0, 0 if h.loop is None else len(h.loop)),
+                    2.0 * math.pi * float(h.radius), h.source) for h in nominal_holes]
+        if not nominal:
+            return []
+    else:
+        c_outer = outer_index(cad)
+        if c_outer is None:
+            return []
+        c_holes = [lp for i, lp in enumerate(cad.boundary_loops) if i != c_outer and len(lp) >= 3]
+        if not c_holes:
+            return []
+        cad_vn = cad.vertex_normals()
+        nominal = []
+        for lp in c_holes:
+            ref = cad_vn[lp].sum(axis=0)
+            fit = fit_circle_3d(cv[lp], cv[_ring(cad, lp, ring)], ref)
+            nominal.append((lp, fit, loop_perimeter(cv, lp), "mesh"))
     nominal.sort(key=lambda t: tuple(np.round(t[1].center, 6)))
 
     r_outer = outer_index(registered)
@@ -246,7 +288,7 @@ def measure_holes(
     r_per = np.array([loop_perimeter(rv, lp) for lp in r_loops])
 
     pairs = []
-    for hi_, (lp, fit, per) in enumerate(nominal):
+    for hi_, (lp, fit, per, _) in enumerate(nominal):
         rad = max(fit.radius, position_tolerance) if match_radius is None else float(match_radius)
         if len(r_loops):
             d = np.linalg.norm(r_cent - fit.center, axis=1)
@@ -261,12 +303,12 @@ def measure_holes(
             used.add(j)
 
     out = []
-    for hi_, (lp, fit, _) in enumerate(nominal):
+    for hi_, (lp, fit, _, src) in enumerate(nominal):
         name = f"H{hi_ + 1}"
         n_cad = fit.normal
         if hi_ not in match:
             out.append(HoleResult(name, lp, None, fit.center, fit.radius, n_cad, None, None, None,
-                                  float("nan"), float("nan"), False, True, float("nan"), fit.rms))
+                                  float("nan"), float("nan"), False, True, float("nan"), fit.rms, src))
             continue
         slp = r_loops[match[hi_]]
         # Orient the REG plane by the CAD normal (REG's own normals could be
@@ -277,5 +319,5 @@ def measure_holes(
         dvec = d - dn * n_cad
         dev = float(np.linalg.norm(dvec))
         out.append(HoleResult(name, lp, slp, fit.center, fit.radius, n_cad, mfit.center, mfit.radius, dvec,
-                              dev, dn, bool(2.0 * dev <= position_tolerance), False, mfit.rms, fit.rms))
+                              dev, dn, bool(2.0 * dev <= position_tolerance), False, mfit.rms, fit.rms, src))
     return out

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from typing import Optional
 
 import numpy as np
-from scipy import stats
+from scipy import special
 from scipy.sparse.csgraph import connected_components
 
 from ..errors import InputError
@@ -23,7 +23,7 @@ def _esd_critical_values(n: int, r: int, alpha: float) -> np.ndarray:
     """Rosner's critical values lambda_1..lambda_r, shape (r,)."""
     i = np.arange(1, r + 1, dtype=np.float64)
     p = 1.0 - alpha / (2.0 * (n - i + 1.0))
-    t = stats.t.ppf(p, n - i - 1.0)
+    t = special.stdtrit(n - i - 1.0, p)  # Student's t quantile (stats.t.ppf; scipy.stats costs 0.4 s to import)
     return (n - i) * t / np.sqrt((n - i - 1.0 + t**2) * (n - i + 1.0))
 
 

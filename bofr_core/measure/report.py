@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Iterable, Optional
+from typing import Any, Iterable, Optional, Sequence
 
 import numpy as np
 
@@ -21,14 +21,15 @@ from ..proximity import SurfaceQuery
 from ._base import DEFAULT_TOLERANCE_MM, BoundaryModel
 from .contours import DEFAULT_CORNER_ANGLE_DEG, ZoneResult, ZoneSpec, measure_contour
 from .deviation import surface_deviation
-from .holes import HoleResult, measure_holes
+from .holes import HoleResult, NominalHole, measure_holes
 from .outliers import DefectRegion, defect_regions, generalized_esd
 
 #: JSON keys of each measured feature, in output order: its attribute names
 #: (``pass`` is the attribute ``passed``).
 _HOLE_KEYS = ("name", "nominal_center", "measured_center", "radius", "nominal_radius", "deviation",
-              "deviation_vector", "normal_offset", "normal", "pass", "missing", "fit_rms")
-_ZONE_KEYS = ("name", "kind", "shape", "n_points", "median", "mean", "min", "max", "pass", "length", "start", "end")
+              "deviation_vector", "normal_offset", "normal", "pass", "missing", "fit_rms", "source")
+_ZONE_KEYS = ("name", "kind", "shape", "n_points", "median", "mean", "min", "max", "pass", "length", "start", "end",
+              "source")
 _REGION_KEYS = ("id", "size", "area", "peak_deviation", "mean_deviation", "location", "centroid", "radius",
                 "max_strain", "mean_strain")
 
@@ -181,6 +182,8 @@ def identify_defects(
     corner_angle: float = DEFAULT_CORNER_ANGLE_DEG,
     hole_match_radius: Optional[float] = None,
     arc_correction: bool = True,
+    nominal_holes: Optional[Sequence[NominalHole]] = None,
+    nominal_zones: Optional[Sequence[ZoneSpec]] = None,
     progress: Optional[ProgressCallback] = None,
     cancel: Optional[CancelToken] = None,
 ) -> DefectReport:
@@ -214,6 +217,9 @@ def identify_defects(
         See :func:`measure_holes`.
     arc_correction : bool
         See :func:`measure_contour`.
+    nominal_holes, nominal_zones : optional
+        Exact nominal holes and contour edges (e.g. from the B-rep), see
+        :func:`measure_holes` and :func:`measure_contour`; default: from the CAD mesh.
     progress, cancel : optional
         Progress callback and cancel token.
 
@@ -241,11 +247,12 @@ def identify_defects(
                                         vertex_strain=vertex_strain)
     check(cancel)
     emit(progress, Progress("defects", 2, total, "holes"))
-    holes = measure_holes(registered, cad, position_tolerance=ptol, match_radius=hole_match_radius)
+    holes = measure_holes(registered, cad, position_tolerance=ptol, match_radius=hole_match_radius,
+                          nominal_holes=nominal_holes)
     check(cancel)
     emit(progress, Progress("defects", 3, total, "contour profile"))
     prof = measure_contour(registered, cad, tolerance=tolerance, zones=zones, corner_angle=corner_angle,
-                           arc_correction=arc_correction, _boundary=bm)
+                           arc_correction=arc_correction, nominal_zones=nominal_zones, _boundary=bm)
     emit(progress, Progress("defects", 4, total, "done"))
     empty_i = np.zeros(0, dtype=np.int64)
     return DefectReport(

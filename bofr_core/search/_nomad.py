@@ -23,6 +23,7 @@ from ..progress import CancelToken
 from ..proximity import SurfaceQuery
 from ..registration.base import Parameter
 from ..registration.methods import apply_bounds, get_method
+from ._guard import EvaluationTimeout, guarded
 from .records import CRITERIA_NAMES, RECORD_KEYS, SearchSettings
 
 _MAX_BUDGET = 100_000
@@ -73,6 +74,11 @@ def validate_settings(settings: SearchSettings) -> None:
     for name in ("elastic_limit", "warm_start", "model_search"):
         if not isinstance(getattr(s, name), (bool, np.bool_)):
             raise InputError(f"{name} must be True or False, got {getattr(s, name)!r}")
+    if s.time_limit is not None and (not _is_real(s.time_limit) or s.time_limit <= 0):
+        raise InputError(f"--time-limit must be a positive number of seconds, got {s.time_limit!r}")
+    for name in ("eval_time_factor", "eval_time_floor"):
+        if not _is_real(getattr(s, name)) or getattr(s, name) <= 0:
+            raise InputError(f"{name} must be a positive number, got {getattr(s, name)!r}")
     for name in ("yield_strength_mpa", "youngs_modulus_mpa"):
         v = getattr(s, name)
         if not _is_real(v) or v <= 0:
@@ -182,16 +188,19 @@ class _BlackBox:
         cancel: Optional[CancelToken],
         keep_field: str = "always",
         threads: int = 1,
+        limits: tuple[Optional[float], Optional[float]] = (None, None),
     ) -> dict[str, Any]:
         """Register and measure. Exceptions become data: status ``ok``, ``failed`` or ``cancelled``.
 
         ``threads`` is passed to registrars whose ``register`` accepts it (a
-        speed hint: results must not depend on it).
+        speed hint: results must not depend on it). ``limits`` are the time
+        guard's ``(seconds, search deadline)``: over them the evaluation
+        fails with a ``"time limit: ..."`` error.
         """
         t0 = time.perf_counter()
         res = failed_result(None)
         try:
-            kwargs: dict[str, Any] = {"progress": None, "cancel": cancel}
+            kwargs: dict[str, Any] = {"progress": None, "cancel": guarded(cancel, limits)}
             if initial is not None:
                 kwargs["initial"] = initial
             if threads > 1 and self.takes_threads:
@@ -200,6 +209,7 @@ class _BlackBox:
             t_reg = time.perf_counter()
             res["register_seconds"] = t_reg - t0
             res["iterations"] = int(getattr(out, "iterations", 0) or 0)
+            res["converged"] = bool(getattr(out, "converged", True))
             v = np.asarray(out.vertices, dtype=np.float64)
             if v.shape != self.scan.vertices.shape:
                 raise ValueError(f"registrar returned vertices of shape {v.shape}, expected {self.scan.vertices.shape}")
@@ -219,6 +229,8 @@ class _BlackBox:
                 except Exception:
                     f = None
             res["field"] = f
+        except EvaluationTimeout as e:  # the time guard: a failed evaluation, not a cancelled search
+            res["error"] = str(e)
         except Cancelled:
             res["status"] = "cancelled"
         except Exception as e:  # a failing black box is data, not a crash

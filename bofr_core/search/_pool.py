@@ -20,6 +20,7 @@ import numpy as np
 
 from ..errors import Cancelled, InputError
 from ..progress import CancelToken, Progress, ProgressCallback, emit
+from ._guard import TimeGuard
 from ._nomad import _BlackBox, _Space, failed_result
 from .records import Evaluation, SearchSettings
 from .selection import pareto_front, select_member
@@ -61,9 +62,9 @@ def _child_ping() -> int:
 
 
 def _child_evaluate(run_id: int, params: dict[str, float], initial: Optional[np.ndarray],
-                    threads: int = 1) -> dict[str, Any]:
+                    threads: int = 1, limits: tuple = (None, None)) -> dict[str, Any]:
     bb = _FORK_STATE[run_id]
-    return bb(params, initial, bb.cancel, keep_field="picklable", threads=threads)
+    return bb(params, initial, bb.cancel, keep_field="picklable", threads=threads, limits=limits)
 
 
 def _threads_per_job(n_jobs: int, workers: int) -> list[int]:
@@ -102,6 +103,7 @@ class _Run:
         self.start: dict[tuple[float, ...], dict[str, float]] = {}  # NOMAD's x0 -> exact initial params
         self._ctx: Any = None
         self._workers = 1
+        self.guard = TimeGuard(settings.time_limit, settings.eval_time_factor, settings.eval_time_floor)
 
     # ---------------------------------------------------------------- pool
     def start_pool(self, workers: int) -> None:
@@ -161,6 +163,7 @@ class _Run:
             strain=float(sc.get("strain", math.nan)),
             stretch=float(sc.get("stretch", math.nan)),
             qos=float(sc.get("qos", math.nan)),
+            fit=float(sc.get("fit", math.nan)),
             max_vertex_strain=mvs,
             iterations=int(res["iterations"]),
             seconds=float(res["seconds"]),
@@ -170,11 +173,13 @@ class _Run:
             error=res["error"],
             feasible=bool(feasible),
             warm_start_from=warm_from,
+            converged=res.get("converged") if ok else None,
             vertices=res["vertices"],
             field=res["field"],
         )
         self.evaluations.append(ev)
         self.units.append(u)
+        self.guard.record(ev.index, ev.seconds, ev.error)
         self._emit(ev)
         return ev
 
@@ -222,6 +227,8 @@ class _Run:
         if self._user_cancelled():
             self.cancelled = True
             return oks
+        if self.guard.time_up():  # the search's time limit: nothing new starts
+            return oks
         n_todo = max(0, min(len(points), self.settings.budget - self.dispatched))
         self.dispatched += n_todo
         jobs = []
@@ -255,7 +262,7 @@ class _Run:
             if self.executor is not None:  # single point while a pool exists: still run it in a worker
                 out.extend(self._parallel([(x, u, params, init, src)]))
             else:
-                res = self.bb(params, init, self.user_cancel)
+                res = self.bb(params, init, self.user_cancel, limits=self.guard.limits())
                 if res["status"] == "cancelled":
                     self.cancelled = True
                 out.append(res)
@@ -264,7 +271,8 @@ class _Run:
     def _parallel(self, jobs: list) -> list[Optional[dict]]:
         assert self.executor is not None and self.shared_cancel is not None
         threads = _threads_per_job(len(jobs), self._workers)
-        futs = [self.executor.submit(_child_evaluate, self.run_id, params, init, th)
+        limits = self.guard.limits()
+        futs = [self.executor.submit(_child_evaluate, self.run_id, params, init, th, limits)
                 for (_x, _u, params, init, _src), th in zip(jobs, threads)]
         out: list[Optional[dict]] = []
         broken: list[int] = []
@@ -291,7 +299,7 @@ class _Run:
                 self.executor.shutdown(wait=True, cancel_futures=True)
                 self._new_executor()
                 _x, _u, params, init, _src = jobs[k]
-                f = self.executor.submit(_child_evaluate, self.run_id, params, init)
+                f = self.executor.submit(_child_evaluate, self.run_id, params, init, 1, limits)
                 try:
                     out[k] = f.result()
                 except BrokenProcessPool:

@@ -29,12 +29,17 @@ AL7050_T7451_YIELD_MPA = 469.0
 AL7050_T7451_YOUNGS_MPA = 71_700.0
 """Young's modulus of Al 7050-T7451, MPa (71.7 GPa, average of tension and compression)."""
 
-CRITERIA_NAMES = ("hausdorff", "strain", "stretch", "qos")
-"""Criteria an objective may name."""
+CRITERIA_NAMES = ("hausdorff", "strain", "stretch", "qos", "fit")
+"""Criteria an objective may name (``fit``: :func:`bofr_core.criteria.robust_fit`)."""
 
-_FLOAT_KEYS = ("hausdorff", "strain", "stretch", "qos", "max_vertex_strain", "seconds", "register_seconds",
+CRITERIA_RESOLUTION = {"hausdorff": 1e-3, "fit": 1e-3, "stretch": 1e-3, "strain": 1e-6, "qos": 1.0}
+"""Smallest difference of each criterion that counts as a trade-off (mm, -, mm, -, percent): 1 um
+(a 25th of the scanner noise), a microstrain, one percentage point of QoS. Used by the
+``nearest-origin-resolved`` selection rule (:mod:`bofr_core.registration.methods`)."""
+
+_FLOAT_KEYS = ("hausdorff", "strain", "stretch", "qos", "fit", "max_vertex_strain", "seconds", "register_seconds",
                "criteria_seconds")
-RECORD_KEYS = ("index",) + _FLOAT_KEYS + ("iterations", "ok", "error", "feasible", "warm_start_from")
+RECORD_KEYS = ("index",) + _FLOAT_KEYS + ("iterations", "ok", "error", "feasible", "warm_start_from", "converged")
 """Keys of :meth:`Evaluation.to_dict` besides the parameters' (no parameter may take one)."""
 
 
@@ -58,6 +63,9 @@ class Evaluation:
         Wall time of registration plus criteria.
     register_seconds, criteria_seconds : float
         Its two parts (NaN when the evaluation failed before them).
+    fit : float
+        Robust two-way fit distance (mm, :func:`bofr_core.criteria.robust_fit`);
+        NaN when it failed (or in a result file written before it existed).
     ok : bool
         False when the registrar raised or returned non-finite values.
     error : str or None
@@ -66,6 +74,9 @@ class Evaluation:
         ``ok`` and within the elastic limit (when that limit is enforced).
     warm_start_from : int or None
         Index of the evaluation whose registered vertices were the start.
+    converged : bool or None
+        Whether the registrar's own stopping test was met (False: it stopped
+        at its iteration cap); None when it failed or in older result files.
     vertices : ndarray, shape (n, 3) or None
         Registered scan vertices (in memory only).
     field : callable or None
@@ -87,6 +98,8 @@ class Evaluation:
     warm_start_from: Optional[int] = None
     register_seconds: float = math.nan
     criteria_seconds: float = math.nan
+    fit: float = math.nan
+    converged: Optional[bool] = None
     vertices: Optional[np.ndarray] = dataclass_field(default=None, repr=False, compare=False)
     field: Optional[Callable[[np.ndarray], np.ndarray]] = dataclass_field(default=None, repr=False, compare=False)
 
@@ -106,6 +119,7 @@ class Evaluation:
             error=self.error,
             feasible=bool(self.feasible),
             warm_start_from=self.warm_start_from,
+            converged=None if self.converged is None else bool(self.converged),
         )
         return d
 
@@ -123,7 +137,7 @@ class Evaluation:
             max_vertex_strain=f("max_vertex_strain"), iterations=int(d.get("iterations", 0)),
             seconds=f("seconds"), ok=bool(d["ok"]), error=d.get("error"), feasible=bool(d.get("feasible", True)),
             warm_start_from=d.get("warm_start_from"), register_seconds=f("register_seconds"),
-            criteria_seconds=f("criteria_seconds"),
+            criteria_seconds=f("criteria_seconds"), fit=f("fit"), converged=d.get("converged"),
         )
 
 
@@ -161,6 +175,13 @@ class SearchSettings:
     model_search : bool
         NOMAD's quadratic-model and Nelder-Mead search steps (on by default);
         off gives larger blocks (better parallel use) at some cost in front quality.
+    time_limit : float or None
+        Seconds for the whole search (``--time-limit``; None: no limit). When
+        it is up nothing new starts and running evaluations are stopped.
+    eval_time_factor, eval_time_floor : float
+        Each evaluation after the first may take ``max(factor x first, floor)``
+        seconds; over that it is stopped and recorded as failed
+        (:mod:`bofr_core.search._guard`).
     """
 
     method: str = "bofr2"
@@ -177,6 +198,9 @@ class SearchSettings:
     select: Optional[int] = None
     objectives: Optional[tuple[str, str]] = None
     model_search: bool = True
+    time_limit: Optional[float] = None
+    eval_time_factor: float = 10.0
+    eval_time_floor: float = 10.0
 
     @property
     def strain_limit(self) -> float:
@@ -231,6 +255,8 @@ class SearchResult:
         The settings, JSON-ready.
     recommended : int or None
         The heuristic's choice (equals ``selected`` unless ``select`` chose another).
+    time_guard : dict
+        The time limits used and what they stopped (:class:`~._guard.TimeGuard`).
     """
 
     evaluations: list[Evaluation]
@@ -246,6 +272,7 @@ class SearchResult:
     nomad_parameters: list[str] = dataclass_field(default_factory=list)
     settings: dict[str, Any] = dataclass_field(default_factory=dict)
     recommended: Optional[int] = None
+    time_guard: dict[str, Any] = dataclass_field(default_factory=dict)
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (no vertices, no fields)."""
         return {
@@ -256,6 +283,7 @@ class SearchResult:
             "nomad_pareto": list(self.nomad_pareto),
             "selected": self.selected,
             "recommended": self.recommended,
+            "time_guard": dict(self.time_guard),
             "selection_reason": self.selection_reason,
             "cancelled": bool(self.cancelled),
             "seconds": float(self.seconds),
@@ -276,4 +304,5 @@ class SearchResult:
             nomad_pareto=[int(i) for i in d.get("nomad_pareto", [])], seconds=float(d.get("seconds", 0.0)),
             stop_reason=d.get("stop_reason", ""), nomad_parameters=list(d.get("nomad_parameters", [])),
             settings=dict(d.get("settings", {})), recommended=d.get("recommended"),
+            time_guard=dict(d.get("time_guard") or {}),
         )

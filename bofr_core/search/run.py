@@ -107,6 +107,9 @@ def run_search(
             reason = f"{e}; fell back to the heuristic: {reason}"
     if run.cancelled:
         reason = f"search cancelled after {len(evaluations)} evaluations; {reason}"
+    elif run.guard.search_time_up:
+        reason = f"search stopped at its time limit ({settings.time_limit:g} s) after {len(evaluations)} " \
+                 f"evaluations; {reason}"
 
     return SearchResult(
         evaluations=evaluations,
@@ -123,6 +126,7 @@ def run_search(
         nomad_parameters=lines,
         settings=settings.to_dict(),
         recommended=recommended,
+        time_guard=run.guard.to_dict(),
     )
 
 

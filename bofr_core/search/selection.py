@@ -12,11 +12,11 @@ from typing import Optional, Sequence
 import numpy as np
 
 from ..errors import InputError
-from ..registration.methods import SMALLEST_SECOND, get_method
-from .records import Evaluation, SearchSettings
+from ..registration.methods import NEAREST_ORIGIN_RESOLVED, SMALLEST_SECOND, get_method
+from .records import CRITERIA_RESOLUTION, Evaluation, SearchSettings
 
-_LABELS = {"hausdorff": "Hausdorff", "strain": "strain", "stretch": "stretch", "qos": "QoS"}
-_UNITS = {"hausdorff": " mm", "strain": "", "stretch": " mm", "qos": " %"}
+_LABELS = {"hausdorff": "Hausdorff", "strain": "strain", "stretch": "stretch", "qos": "QoS", "fit": "robust fit"}
+_UNITS = {"hausdorff": " mm", "strain": "", "stretch": " mm", "qos": " %", "fit": " mm"}
 
 
 def pareto_front(values: np.ndarray, ok: np.ndarray) -> list[int]:
@@ -91,6 +91,11 @@ def select_member(
       ``(v - min) / (max - min)`` (0 for every member when ``max == min``);
       the member with the smallest Euclidean norm of the normalised point is
       chosen; exact ties go to the lowest index.
+    * ``sheet``: the same, except that each axis's range is floored at the
+      criterion's resolution (:data:`CRITERIA_RESOLUTION`: 1 um for
+      distances), so that a front spanning less than that along an axis (the
+      thin sheet's fit hardly depends on its parameters) does not have its
+      noise stretched to [0, 1].
     * ``bofr1`` (paper Section 4): the front member with the smallest second
       objective (stretch); ties go to the lowest index.
 
@@ -148,6 +153,8 @@ def select_member(
     pts = np.array([[by_index[i].value(a) for a in axes] for i in front], dtype=np.float64)
     lo = pts.min(axis=0)
     rng = pts.max(axis=0) - lo
+    if get_method(method).selection == NEAREST_ORIGIN_RESOLVED:
+        rng = np.maximum(rng, [CRITERIA_RESOLUTION.get(a, 0.0) for a in axes])
     norm = np.divide(pts - lo, rng, out=np.zeros_like(pts), where=rng > 0)
     dist = np.sqrt(np.sum(norm**2, axis=1))
     j = int(np.argmin(dist))

@@ -4,7 +4,13 @@
   in ``tmp_path``) so the user's settings are never read or written.
 * ``window`` creates the main window, shows it and closes it afterwards
   (which cancels and joins its workers and releases the VTK window).
-* Every test fails if it leaves a worker QThread running.
+* A modal message box would block the test run forever (Qt's modal loop
+  never returns to Python, so pytest-timeout cannot fire): every box is
+  replaced by a recorder, and a test that opens one it did not expect fails
+  with the box's text. Tests that expect a box patch it themselves.
+* Every test fails if it leaks (napari's ``make_napari_viewer`` check) a
+  top-level widget still alive after its fixtures closed, a worker QThread
+  still running, or a child process (``multiprocessing.active_children``).
 """
 from __future__ import annotations
 
@@ -16,14 +22,13 @@ pytest.importorskip("PySide6")
 pytest.importorskip("pyvistaqt")
 
 from PySide6.QtCore import QCoreApplication, QSettings  # noqa: E402
+from PySide6.QtWidgets import QMessageBox  # noqa: E402
 
-from app import worker  # noqa: E402
-from app.main import dispose  # noqa: E402
 from bofr_core import pipeline  # noqa: E402
-from guitools import StallMeter, fast_settings  # noqa: E402
+from bofr_core.data import demo_case  # noqa: E402
+from guitools import LeakCheck, StallMeter, fast_settings  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[2]
-DEMO = ROOT / "resources" / "demo"
+DEMO = demo_case()
 
 
 @pytest.fixture(autouse=True)
@@ -42,16 +47,34 @@ def _private_qsettings(qapp, tmp_path):
 
 
 @pytest.fixture(autouse=True)
-def _no_leaked_threads(qapp):
-    """Fail a test that leaves a worker thread running (after its fixtures closed);
-    then delete what the test closed, and collect its garbage, on this (GUI) thread."""
+def _no_modal_boxes(monkeypatch):
+    """Record message boxes instead of blocking on them; fail on unexpected ones."""
+    opened: list[str] = []
+
+    def recorder(kind: str):
+        def box(parent, title, text, *a, **k):
+            opened.append(f"{kind} box {title!r}: {text}")
+            return QMessageBox.StandardButton.Ok
+        return staticmethod(box)
+
+    for kind in ("critical", "warning", "information", "question", "about"):
+        monkeypatch.setattr(QMessageBox, kind, recorder(kind).__func__)
     yield
-    leaked = worker.running_threads()
-    if leaked:
-        worker.wait_all(20_000)  # do not let it disturb the next test
-    dispose()
-    if leaked:
-        pytest.fail(f"the test leaked {len(leaked)} running worker QThread(s)")
+    if opened:
+        pytest.fail("unexpected message box(es): " + " | ".join(opened))
+
+
+@pytest.fixture(autouse=True)
+def _no_leaks(qapp):
+    """Fail a test that leaks a top-level widget, a running worker QThread or a
+    child process once its fixtures closed (they run before this teardown);
+    on the way, delete what the test closed and collect its garbage on this
+    (GUI) thread (:class:`guitools.LeakCheck`)."""
+    check = LeakCheck()
+    yield
+    problems = check.finish()
+    if problems:
+        pytest.fail("the test leaked " + "; ".join(problems))
 
 
 @pytest.fixture

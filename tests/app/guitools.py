@@ -1,11 +1,15 @@
 """Helpers of the GUI tests (imported by conftest.py and the test modules)."""
 from __future__ import annotations
 
+import multiprocessing
 import time
 from pathlib import Path
 
 from PySide6.QtCore import QElapsedTimer, QTimer
+from PySide6.QtWidgets import QApplication
 
+from app import worker
+from app.main import dispose
 from bofr_core import pipeline
 
 LONG = 120_000  # ms: generous timeout of a small run on a loaded 2-core machine
@@ -70,3 +74,45 @@ class StallMeter:
 def wait_idle(qtbot, w, timeout: int = 30_000) -> None:
     qtbot.waitUntil(lambda: not w.controller.busy, timeout=timeout)
     time.sleep(0.01)
+
+
+class LeakCheck:
+    """What a test leaves behind (napari's ``make_napari_viewer`` check):
+    top-level widgets that did not exist when it was made, running worker
+    QThreads, child processes."""
+
+    def __init__(self) -> None:
+        self.before = QApplication.topLevelWidgets()  # held: their ids stay unique
+        self.known = {id(w) for w in self.before}
+
+    def finish(self) -> list[str]:
+        """Describe every leak, then clean it up so that it cannot disturb the next
+        test (threads joined, widgets closed and deleted, processes terminated).
+        Also deletes what was closed and collects the garbage on this (GUI) thread."""
+        problems = []
+        threads = worker.running_threads()
+        if threads:
+            problems.append(f"{len(threads)} running worker QThread(s)")
+            worker.wait_all(20_000)
+        dispose()  # deletes the widgets closed with WA_DeleteOnClose or by qtbot
+        widgets = [w for w in QApplication.topLevelWidgets() if id(w) not in self.known]
+        if widgets:
+            problems.append("top-level widget(s) " + ", ".join(_describe(w) for w in widgets))
+            for w in widgets:
+                w.close()
+                w.deleteLater()
+            dispose()
+        children = multiprocessing.active_children()  # also reaps the finished ones
+        if children:
+            problems.append("child process(es) " + ", ".join(f"{p.name} (pid {p.pid})" for p in children))
+            for p in children:
+                p.terminate()
+                p.join(5.0)
+        return problems
+
+
+def _describe(w) -> str:
+    try:
+        return f"{type(w).__name__}({w.objectName() or w.windowTitle()!r})"
+    except RuntimeError:  # deleted meanwhile
+        return type(w).__name__

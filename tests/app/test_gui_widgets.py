@@ -24,7 +24,7 @@ from bofr_core.registration import METHODS
 # ---------------------------------------------------------------------- Pareto plot
 def ev(i, h, s, q, ok=True, feasible=True):
     return {"index": i, "stiffness": 10.0 ** i, "boundary": 0.5, "hausdorff": h if ok else None,
-            "strain": s if ok else None, "stretch": None, "qos": q if ok else None, "ok": ok, "feasible": feasible,
+            "fit": h if ok else None, "strain": s if ok else None, "stretch": None, "qos": q if ok else None, "ok": ok, "feasible": feasible,
             "error": None if ok else "diverged", "iterations": 3, "seconds": 0.1, "warm_start_from": None}
 
 
@@ -298,3 +298,28 @@ def test_a_failing_child_reports_its_error(qtbot):
         worker.start(w)
     assert isinstance(sig.args[0], InputError) and "part.stl" in str(sig.args[0])
     qtbot.waitUntil(lambda: not worker.running_threads(), timeout=10_000)
+
+
+def test_leak_check_reports_and_cleans_up_every_kind_of_leak(qtbot):
+    """The autouse ``_no_leaks`` fixture's check fails a test for each kind of leak."""
+    import multiprocessing
+
+    from PySide6.QtWidgets import QWidget
+
+    from guitools import LeakCheck
+
+    check = LeakCheck()
+    assert check.finish() == []
+    check = LeakCheck()
+    stray = QWidget()
+    stray.setObjectName("stray")
+    stray.show()
+    child = multiprocessing.get_context("spawn").Process(target=time.sleep, args=(30,), name="stray-child")
+    child.start()
+    worker.start(worker.Worker(time.sleep, 0.3))
+    problems = check.finish()
+    assert len(problems) == 3, problems
+    assert "running worker QThread" in problems[0]
+    assert "QWidget('stray')" in problems[1] and "stray-child" in problems[2]
+    assert not child.is_alive() and not worker.running_threads()
+    assert LeakCheck().finish() == []  # cleaned up: nothing left for the next test

@@ -11,7 +11,6 @@ from PySide6.QtWidgets import QApplication, QMessageBox
 
 from app.controller import SessionController
 from app.defects_table import ROLE_LOCATION
-from bofr_core import pipeline
 from guitools import LONG, fast_settings, open_inputs, wait_idle
 
 
@@ -130,20 +129,21 @@ def test_selecting_another_member_updates_every_view(window, qtbot, core_inspect
     pos = window.pareto.widget_pos(other)
     with qtbot.waitSignal(c.memberChanged, timeout=30_000) as sig:
         qtbot.mouseClick(window.pareto.canvas, Qt.MouseButton.LeftButton, pos=pos)
-    assert sig.args[0].index == other == c.inspection.selected
+    assert sig.args[0].selected == other == c.inspection.selected and sig.args[0] is c.inspection
+    assert core_inspection.selected == first  # a new inspection: the adopted one is unchanged
     assert window.pareto.selected == other
     after = window.scene.current_scalars()
     assert after.shape == before.shape and not np.allclose(after, before)
-    assert np.allclose(after, sig.args[0].deviation)
+    assert np.allclose(after, sig.args[0].defects.deviation)
     # what the renderer draws: the mapper's input after the shading pipeline ran
     from vtkmodules.util.numpy_support import vtk_to_numpy
 
     window.scene.render_now()
     drawn = window.scene.plotter.actors["registered"].mapper.GetInput()
-    assert np.allclose(vtk_to_numpy(drawn.GetPointData().GetArray("deviation")), sig.args[0].deviation)
+    assert np.allclose(vtk_to_numpy(drawn.GetPointData().GetArray("deviation")), sig.args[0].defects.deviation)
     assert np.allclose(vtk_to_numpy(drawn.GetPoints().GetData()), c.inspection.registered.vertices)
     window.scene.color_mode.setCurrentIndex(window.scene.color_mode.findData("strain"))
-    assert np.allclose(window.scene.current_scalars(), sig.args[0].strain)
+    assert np.allclose(window.scene.current_scalars(), sig.args[0].criteria.vertex_strain)
     wait_idle(qtbot, window)
     # back to the recommended member
     assert window.actions["accept"].isEnabled() == (other != c.recommended)
@@ -205,8 +205,6 @@ def test_session_saves_and_reopens_without_recomputing(window, qtbot, core_inspe
         window.controller.save_session(tmp_path / "session")
     assert {"registered", "result", "members"} <= set(sig.args[0])
     wait_idle(qtbot, window)
-    if not hasattr(pipeline, "load_inspection"):
-        pytest.skip("bofr_core.pipeline.load_inspection does not exist yet: saved, but cannot reopen")
     import bofr_core.search
 
     def no_search(*a, **k):
@@ -222,10 +220,10 @@ def test_session_saves_and_reopens_without_recomputing(window, qtbot, core_inspe
             w2.controller.open_session(tmp_path / "session")
         wait_idle(qtbot, w2)
         insp = w2.controller.inspection
-        assert insp.selected == other == sig.args[0].index
+        assert insp.selected == other == sig.args[0].selected
         assert len(insp.search.evaluations) == len(core_inspection.search.evaluations)
         assert w2.pareto.selected == other
-        assert np.allclose(sig.args[0].deviation, core_inspection.defects.deviation, atol=1e-9)
+        assert np.allclose(sig.args[0].defects.deviation, c.inspection.defects.deviation, atol=1e-9)
     finally:
         w2.close()
 

@@ -38,6 +38,9 @@ def test_help_open_demo_case(window, qtbot):
     qtbot.waitUntil(lambda: all(c.meshes[r] is not None for r in ("cad", "scan")) and not c.busy, timeout=60_000)
     assert window.actions["run"].isEnabled()
     assert "vertices" in window.inputs.boxes["scan"].stats.text()
+    from bofr_core.data import demo_case
+
+    assert c.paths["cad"] == demo_case() / "cad.ply"  # the packaged demo, not the synthetic fallback
 
 
 def test_drag_and_drop_two_files(window, qtbot, demo_paths, tmp_path):
@@ -139,7 +142,7 @@ def test_toggles_and_views(shown, qtbot, tmp_path):
     sc.show_defects.setChecked(True)
     assert len(overlays()) == n
     shown.controller.select_member(shown.controller.inspection.selected)  # redraws do not pile up
-    sc.show_member(shown.controller.member)
+    sc.show_member(shown.controller.inspection)
     assert len(overlays()) == n
     sc.color_mode.setCurrentIndex(sc.color_mode.findData("plain"))
     assert sc.current_scalars() is None and not sc.plotter.scalar_bars
@@ -158,7 +161,7 @@ def test_toggles_and_views(shown, qtbot, tmp_path):
 
 def test_bad_session_folder(window, qtbot, boxes, tmp_path):
     if not window.controller.session_reopen_available():
-        pytest.skip("bofr_core.pipeline.load_inspection does not exist yet")
+        pytest.skip("bofr_core.session.load_inspection does not exist yet")
     window.controller.open_session(tmp_path)
     qtbot.waitUntil(lambda: bool(boxes), timeout=10_000)
     assert "session" in boxes[0][0].lower() and "result.json" in boxes[0][1]
@@ -184,3 +187,6 @@ def test_entry_point_runs_the_demo_and_saves_a_picture(qtbot, tmp_path, monkeypa
     png = tmp_path / "window.png"
     assert app_main.main(["--demo", "--run", "--screenshot", str(png), "--quit"]) == 0
     assert png.stat().st_size > 20_000
+    from PySide6.QtWidgets import QApplication
+
+    assert QApplication.instance().windowIcon().availableSizes()  # the packaged icon set

@@ -1,18 +1,18 @@
 """The CLI and the pipeline end to end, on the bundled demo case (small budgets)."""
 import json
 import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from bofr_core.cli import main
+from bofr_core.data import demo_case
 from bofr_core.io import read_mesh
-from bofr_core.pipeline import InspectionSettings, load_inspection, run_inspection
+from bofr_core.pipeline import InspectionSettings, run_inspection
+from bofr_core.session import load_inspection
 
-ROOT = Path(__file__).resolve().parents[2]
-CAD = ROOT / "resources" / "demo" / "cad.ply"
-SCAN = ROOT / "resources" / "demo" / "scan.ply"
+CAD = demo_case() / "cad.ply"
+SCAN = demo_case() / "scan.ply"
 
 
 def test_register_writes_same_mesh_and_json(tmp_path, capsys):
@@ -106,6 +106,40 @@ def test_saved_inspection_reopens_without_search(inspected, monkeypatch):
     reg, _ = read_mesh(inspected / "registered.ply")
     np.testing.assert_allclose(insp.registered.vertices, reg.vertices, atol=1e-12)
     np.testing.assert_allclose(insp.defects.deviation, reg.point_data["deviation"], atol=1e-12)
+
+
+def test_show_member_returns_a_new_complete_inspection(inspected):
+    import dataclasses
+
+    from bofr_core.errors import InputError
+    from bofr_core.pipeline import show_member
+
+    insp = load_inspection(inspected)
+    first = insp.selected
+    other = next(i for i in sorted(insp.member_vertices) if i != first)
+    before = insp.defects.deviation.copy()
+    shown = show_member(insp, other)
+    assert shown is not insp and shown.selected == shown.member.index == shown.search.selected == other
+    assert insp.selected == insp.search.selected == first  # the old one is unchanged
+    np.testing.assert_array_equal(insp.defects.deviation, before)
+    assert not np.allclose(shown.registered.vertices, insp.registered.vertices)
+    assert shown.search.evaluations is insp.search.evaluations and shown.recommended == insp.recommended
+    assert show_member(shown, first).criteria.scalars() == insp.criteria.scalars()  # deterministic
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        shown.member = insp.member
+    with pytest.raises(InputError, match="successful evaluations"):
+        show_member(insp, 99)
+
+
+def test_a_session_saved_without_recommended_gets_it_from_the_core(inspected, tmp_path):
+    d = json.loads((inspected / "result.json").read_text())
+    assert d["recommended"] is not None
+    shutil.copytree(inspected, tmp_path / "old")
+    del d["recommended"]  # as written before the search recorded it
+    (tmp_path / "old" / "result.json").write_text(json.dumps(d))
+    saved = json.loads((inspected / "result.json").read_text())["recommended"]
+    insp = load_inspection(tmp_path / "old")
+    assert insp.recommended == insp.search.recommended == saved
 
 
 def test_cancel_before_any_evaluation_raises():

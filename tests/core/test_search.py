@@ -21,6 +21,7 @@ from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken, check
 from bofr_core.proximity import SurfaceQuery
 from bofr_core.registration.base import Parameter, RegistrationOutput
+from bofr_core.registration.methods import get_method
 from bofr_core.search import (
     AL7050_T7451_YIELD_MPA,
     AL7050_T7451_YOUNGS_MPA,
@@ -290,9 +291,9 @@ def test_pareto_front_matches_the_definition(values, mask):
     assert pareto_front(values, ok) == brute
 
 
-def ev(i, h, s, q, st=None, ok=True, feasible=True):
+def ev(i, h, s, q, st=None, ok=True, feasible=True, fit=None):
     return Evaluation(i, {"a": 1.0, "b": 2.0}, h, s, st if st is not None else s, q, s, 1, 0.0, ok,
-                      None if ok else "boom", feasible and ok)
+                      None if ok else "boom", feasible and ok, fit=h if fit is None else fit)
 
 
 def test_select_member_qos_rule():
@@ -307,6 +308,24 @@ def test_select_member_qos_rule():
     evs[1] = ev(1, 0.5, 0.5, 50)
     evs[0] = ev(0, 0.1, 0.9, 10)
     assert select_member(evs, [0, 1, 2], "bofr2")[0] == 0
+
+
+def test_sheet_objectives_and_resolved_selection():
+    assert get_method("sheet").objectives == ("fit", "strain")
+    assert get_method("bofr2").objectives == ("hausdorff", "strain")  # the paper's stay
+    # A front whose fits differ by nanometres (the thin sheet's): the fit axis is floored at 1 um,
+    # so strain and QoS choose; Eq. 7 as the paper writes it (bofr2) stretches the nanometres to [0, 1].
+    evs = [ev(0, 1.5, 4e-5, 6.0, fit=0.011550), ev(1, 1.5, 2e-6, 6.0, fit=0.011562), ev(2, 1.5, 1e-5, 6.0,
+                                                                                     fit=0.011556)]
+    i, why = select_member(evs, [0, 1, 2], "sheet")
+    assert i == 1 and "robust fit, strain, QoS" in why
+    assert select_member(evs, [0, 1, 2], "bofr2", objectives=("fit", "strain"))[0] == 2
+    # A real fit trade-off (tens of um) is still traded against strain.
+    evs = [ev(0, 1.5, 4e-5, 6.0, fit=0.010), ev(1, 1.5, 2e-6, 6.0, fit=0.060), ev(2, 1.5, 1e-5, 6.0, fit=0.020)]
+    assert select_member(evs, [0, 1, 2], "sheet")[0] == 2
+    d = ev(0, 1.5, 4e-5, 6.0, fit=0.0115).to_dict()
+    assert d["fit"] == 0.0115 and Evaluation.from_dict(d, ["a", "b"]).fit == 0.0115
+    assert math.isnan(Evaluation.from_dict({k: v for k, v in d.items() if k != "fit"}, ["a", "b"]).fit)
 
 
 def test_select_member_ties_zero_range_single():

@@ -21,7 +21,8 @@ from reporttools import DEMO, EVALS  # noqa: E402
 
 @pytest.fixture(scope="session")
 def report_case(tmp_path_factory):
-    from bofr_core.pipeline import InspectionSettings, run_inspection, write_outputs
+    from bofr_core.pipeline import InspectionSettings, run_inspection
+    from bofr_core.session import write_outputs
     from bofr_report import write_report
 
     settings = InspectionSettings(evals=EVALS, workers=1, seed=0)

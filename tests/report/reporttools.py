@@ -5,8 +5,10 @@ import dataclasses
 import os
 from pathlib import Path
 
+from bofr_core.data import demo_case
+
 ROOT = Path(__file__).resolve().parents[2]
-DEMO = ROOT / "resources" / "demo"
+DEMO = demo_case()
 EVALS = 4
 
 
