@@ -98,15 +98,8 @@ def annotation_html(data: ReportData, images: dict[str, bytes]) -> list[str]:
 
 
 def build_html(data: ReportData, images: dict[str, bytes]) -> str:
-    """The report as one self-contained HTML document (str).
-
-    Parameters
-    ----------
-    data : ReportData
-    images : dict
-        PNG bytes per key of :data:`bofr_report.render.IMAGE_KEYS` (missing
-        keys are skipped).
-    """
+    """The report as one self-contained HTML document (str); the same
+    ``data`` and ``images`` as :func:`bofr_report.pdf.build_pdf`."""
     v = data.verdict
     c = data.captions
     e = escape

@@ -60,6 +60,21 @@ def _vertex_order(mesh: Mesh, flaps: np.ndarray) -> np.ndarray:
     return np.asarray(lu.perm_c, dtype=np.int64).argsort()
 
 
+class _LowRankDown:
+    """Solves with ``H - U U^T / mu`` from the factors of ``H`` (Woodbury; permuted dof order)."""
+
+    def __init__(self, lu: Any, U: np.ndarray, mu: float) -> None:
+        self.lu = lu
+        self.U = U
+        self.HU = lu.solve(U) if U.shape[1] else U
+        cap = mu * np.eye(U.shape[1]) - U.T @ self.HU
+        self.cap = np.linalg.inv(0.5 * (cap + cap.T)) if U.shape[1] else cap
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        y = self.lu.solve(b)
+        return y + self.HU @ (self.cap @ (self.U.T @ y))
+
+
 class SheetModel:
     """The parameter-independent part of a thin-sheet registration.
 
@@ -287,13 +302,29 @@ class SheetModel:
             st.terms = self.terms(st, fx)
         return st
 
+    def _membrane_energy(self, st: _State, fx: _Fixed) -> float:
+        """Membrane energy / mu: ``sum_t A_t ||S_t - I - E0_t||^2`` less the released part (``fx``'s rest metric)."""
+        if fx.strain_degree is None and fx.strain0 is None:
+            return float(st.en.sum())
+        if fx.strain_degree is None:
+            r = self._strain_values(st.S, fx)
+            return float(np.dot(self.tri_area, np.einsum("mr,mr->m", r, r)))
+        # ||r||^2 - g ||P r||^2 (g = strain_release): gradient B^T A (r - g P r), Gauss-Newton
+        # matrix H - g U U^T / mu (see factor).
+        r = self._strain_values(st.S, None)
+        if fx.strain0 is not None:
+            r = r - fx.strain0
+        psi = self.strain_space(fx.strain_degree)
+        c = np.einsum("m,mrq,mr->q", self.tri_area, psi, r)
+        return float(np.dot(self.tri_area, np.einsum("mr,mr->m", r, r)) - fx.strain_release * np.dot(c, c))
+
     def terms(self, st: _State, fx: _Fixed) -> _Terms:
         """The energy terms at ``st`` with the target, weights and scales of ``fx``."""
         data = st.data
         dth = st.theta - fx.theta_target
         aw = self.vertex_area * fx.w
         return _Terms(
-            membrane=float(fx.mu * st.en.sum()),
+            membrane=float(fx.mu * self._membrane_energy(st, fx)),
             bending=float(self.kb * np.dot(self.flap_w, dth * dth)),
             surface=float(np.dot(aw, data.d * data.d)),
             boundary=(float(fx.beta * np.dot(self.bnd_len, _cauchy_energy(data.db, fx.sb)))
@@ -306,7 +337,82 @@ class SheetModel:
         theta, _ = _dihedral(rest + self.smoother @ (x - rest), self.flaps)
         return theta
 
-    def _strain_rows(self, st: _State) -> tuple[np.ndarray, np.ndarray]:
+    def _strain_values(self, S: np.ndarray, fx: Optional[_Fixed]) -> np.ndarray:
+        """Membrane residuals ``(e11, e22, sqrt2 e12)`` (m, 3) of stretches ``S`` (m, 2, 2).
+
+        With ``fx.strain_degree`` set, the part a polynomial strain field
+        explains (its area-weighted least-squares fit) is removed: that field
+        is free (variable projection, see :meth:`strain_space`).
+        """
+        r = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
+        if fx is not None and fx.strain0 is not None:
+            r = r - fx.strain0
+        if fx is not None and fx.strain_degree is not None:
+            psi = self.strain_space(fx.strain_degree)
+            c = np.einsum("m,mrq,mr->q", self.tri_area, psi, r)
+            r = r - fx.strain_release * np.einsum("mrq,q->mr", psi, c)
+        return r
+
+    def cad_strain(self) -> np.ndarray:
+        """Strain rows (m, 3) of the rest scan's triangles measured on the planes of their closest CAD triangles.
+
+        The nominal metric under the hypothesis that the free state is the
+        nominal moved along its normals (an elastic sag): zero membrane
+        strain then means the CAD's lengths (``rest_metric="cad"``,
+        experimental, docs/registration-sheet.md). Cached on first use
+        (deterministic, so the model stays read-only in effect).
+        """
+        if "_cad_strain" not in self.__dict__:
+            # Onto the plane of the closest CAD triangle, not the clamped closest point: beyond the
+            # CAD's outline or over a hole (contour and hole defects) the surface is continued.
+            p = self.scan.vertices
+            q = self.cad_query.closest(p)
+            nrm = self.cad_normals[q.faces]
+            cp = p - np.einsum("ij,ij->i", p - q.points, nrm)[:, None] * nrm
+            F = np.einsum("maj,mak->mjk", cp[self.scan.faces], self.G)
+            _, S = _polar_2(F)
+            r = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
+            r[~self.tri_ok] = 0.0
+            self._cad_strain = r
+        return self._cad_strain
+
+    def strain_space(self, degree: int) -> np.ndarray:
+        """Polynomial membrane strain fields (m, 3, q), orthonormal for ``sum_t A_t <., .>``.
+
+        Every symmetric 3-D tensor field whose six components are polynomials
+        of total degree <= ``degree`` in the rest scan's two principal
+        coordinates, taken to each triangle's rest frame (``E^T T E``, as the
+        residual rows ``(e11, e22, sqrt2 e12)``). Such a field is what an
+        elastic free state carries relative to the nominal (a smooth strain);
+        a hole pulled in or a dent reshaped is mostly not one (but see
+        docs/registration-sheet.md: released fully, such fields let the
+        contour term fit part of the contour defects). Cached per degree.
+        """
+        cache = self.__dict__.setdefault("_strain_spaces", {})
+        if degree in cache:
+            return cache[degree]
+        p = self.scan.vertices
+        c = p[self.scan.faces].mean(axis=1)
+        w = self.tri_area
+        mean = np.einsum("m,mj->j", w, c) / w.sum()
+        _, _, vt = np.linalg.svd((c - mean) * np.sqrt(w)[:, None], full_matrices=False)
+        uv = (c - mean) @ vt[:2].T
+        uv /= max(float(np.sqrt(np.einsum("m,mj->", w, uv * uv) / w.sum())), 1e-300)
+        phi = np.stack([uv[:, 0] ** i * uv[:, 1] ** j for i in range(degree + 1) for j in range(degree + 1 - i)], 1)
+        sym = np.zeros((6, 3, 3))
+        for k, (a, b) in enumerate(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))):
+            sym[k, a, b] = sym[k, b, a] = 1.0
+        Et = self.rest_frame[:, :, :2]
+        e = np.einsum("mia,kij,mjb->mkab", Et, sym, Et)  # (m, 6, 2, 2)
+        rows = np.stack([e[..., 0, 0], e[..., 1, 1], _SQRT2 * e[..., 0, 1]], axis=2)  # (m, 6, 3)
+        psi = np.einsum("mp,mkr->mrpk", phi, rows).reshape(len(w), 3, -1)
+        psi[~self.tri_ok] = 0.0
+        _, sv, vt = np.linalg.svd((np.sqrt(w)[:, None, None] * psi).reshape(-1, psi.shape[2]), full_matrices=False)
+        keep = sv > 1e-8 * sv[0]
+        cache[degree] = np.einsum("mrq,qk->mrk", psi, vt[keep].T / sv[keep])
+        return cache[degree]
+
+    def _strain_rows(self, st: _State, fx: Optional[_Fixed] = None) -> tuple[np.ndarray, np.ndarray]:
         """Linearised membrane strain rows ``(e11, e22, sqrt2 e12)`` (m, 3, 9) and their values (m, 3)."""
         G = self.G
         r1 = st.R[:, :, 0]
@@ -315,9 +421,7 @@ class SheetModel:
         B[:, 0] = G[:, :, 0, None] * r1[:, None, :]
         B[:, 1] = G[:, :, 1, None] * r2[:, None, :]
         B[:, 2] = (G[:, :, 1, None] * r1[:, None, :] + G[:, :, 0, None] * r2[:, None, :]) / _SQRT2
-        S = st.S
-        r0 = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
-        return B.reshape(-1, 3, 9), r0
+        return B.reshape(-1, 3, 9), self._strain_values(st.S, fx)
 
     def _boundary_weights(self, data: _Data, fx: _Fixed) -> np.ndarray:
         """IRLS weights (nb,) of the boundary term: ``beta l_i w(db_i)``."""
@@ -326,7 +430,7 @@ class SheetModel:
     def gradient(self, st: _State, fx: _Fixed) -> np.ndarray:
         """Half the energy gradient, shape (n, 3) (the Gauss-Newton right-hand side)."""
         n = self.scan.n_vertices
-        B, r0 = self._strain_rows(st)
+        B, r0 = self._strain_rows(st, fx)
         gt = np.einsum("m,mri,mr->mi", fx.mu * self.tri_area, B, r0)
         gb = (self.kb * self.flap_w * (st.theta - fx.theta_target))[:, None] * st.dtheta
         grad = (np.bincount(self.tri_dof.ravel(), gt.ravel(), 3 * n)
@@ -366,7 +470,16 @@ class SheetModel:
         data_arr = np.bincount(self.pat_inv, vals, len(self.pat_indices))
         # The pattern is symmetric, so the CSR arrays read as CSC describe the same matrix.
         H = sp.csc_matrix((data_arr, self.pat_indices, self.pat_indptr), shape=(self.nd, self.nd))
-        return sla.splu(H, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        lu = sla.splu(H, permc_spec="NATURAL", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+        if fx.strain_degree is None:
+            return lu
+        # The released strain field: the membrane block is B^T A (I - g P) B, P the A-orthogonal projection
+        # on the fields psi, i.e. H - g U U^T / mu with U = mu B^T A psi (low rank: Woodbury on H's factors).
+        psi = self.strain_space(fx.strain_degree)
+        Ut = np.einsum("m,mri,mrq->miq", fx.mu * self.tri_area, B, psi)
+        U = np.zeros((self.nd, psi.shape[2]))
+        np.add.at(U, self.dof_pos[self.tri_dof.ravel()], Ut.reshape(-1, psi.shape[2]))
+        return _LowRankDown(lu, U, fx.mu / fx.strain_release)
 
     def damping_norm(self, st: _State, dx: np.ndarray) -> float:
         """``dx^T (eps M + l^4 K_h) dx`` (see :meth:`factor`)."""

@@ -109,6 +109,21 @@ class SheetRegistrar:
     robust : str
         Weight function of the surface term: ``"cauchy"`` (default) or the
         redescending ``"geman-mcclure"``. The boundary term is always Cauchy.
+    rest_metric : str
+        Membrane rest metric (issue 10 item 4; experimental, measured in
+        docs/registration-sheet.md, neither meets its target, so the default
+        stays ``"scan"``). ``"scan"``: the free-state scan's own metric (a
+        free state that carries membrane strain relative to the nominal keeps
+        it). ``"cad"``: the scan's triangles measured on their projections on
+        the planes of their closest CAD triangles (right if the free state is
+        the nominal moved along its normals, wrong for an isometric sag).
+        ``"smooth"``: strain fields whose components are polynomials of
+        degree ``strain_degree`` cost only ``1 - strain_release`` of their
+        membrane energy (only the contour term then sets them).
+    strain_degree : int
+        Degree of the released strain fields (``rest_metric="smooth"``).
+    strain_release : float
+        Fraction in (0, 1] of the released fields' membrane cost taken off.
     """
 
     parameters: tuple[Parameter, ...] = (STIFFNESS, BOUNDARY)
@@ -132,6 +147,9 @@ class SheetRegistrar:
         smooth_spacings: float = 8.0,
         surface_factor: float = 2.0,
         robust: str = "cauchy",
+        rest_metric: str = "scan",
+        strain_degree: int = 2,
+        strain_release: float = 1.0,
     ) -> None:
         if not (np.isfinite(noise) and noise > 0):
             raise InputError(f"sheet registrar: noise must be a positive number of mm, got {noise!r}")
@@ -153,6 +171,13 @@ class SheetRegistrar:
         if robust not in ("cauchy", "geman-mcclure"):
             raise InputError(f"sheet registrar: robust must be 'cauchy' or 'geman-mcclure', got {robust!r}")
         self.robust = robust
+        if rest_metric not in ("scan", "cad", "smooth"):
+            raise InputError(f"sheet registrar: rest_metric must be 'scan', 'cad' or 'smooth', got {rest_metric!r}")
+        self.rest_metric = rest_metric
+        self.strain_degree = int(strain_degree)
+        if not (0.0 < strain_release <= 1.0):
+            raise InputError(f"sheet registrar: strain_release must be in (0, 1], got {strain_release!r}")
+        self.strain_release = float(strain_release)
         self._w = _cauchy_weight if robust == "cauchy" else _gm_weight
         self._model: Optional[SheetModel] = None
         self._rest_query: Optional[_RestQuery] = None
@@ -243,7 +268,9 @@ class SheetRegistrar:
         sb = max(2.0 * float(np.median(np.abs(db))), self.boundary_floor) if db.size else self.boundary_floor
         if prev is not None:
             s, sb = min(s, prev.s), min(sb, prev.sb)
-        return _Fixed(mu, beta, model.smooth_target(st.x), self._w(rbar, s), s, sb)
+        deg = self.strain_degree if self.rest_metric == "smooth" else None
+        e0 = model.cad_strain() if self.rest_metric == "cad" else None
+        return _Fixed(mu, beta, model.smooth_target(st.x), self._w(rbar, s), s, sb, deg, e0, self.strain_release)
 
     def register(self, params: dict[str, float], *, progress: Optional[ProgressCallback] = None,
                  cancel: Optional[CancelToken] = None, initial: Optional[np.ndarray] = None) -> RegistrationOutput:

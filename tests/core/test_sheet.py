@@ -318,3 +318,37 @@ def test_field_carries_the_registration(panel: Panel, cold) -> None:
     again = pickle.loads(pickle.dumps(cold.field))
     assert again.rest.__dict__["_query"] is None
     assert np.array_equal(again(off), cold.field(off))
+
+
+def _sphere_patch(radius: float, scale: float) -> Mesh:
+    """A 60 x 60 mm cap of a sphere (radius ``radius``) through the origin, scaled by ``scale`` about its centre."""
+    g = np.linspace(-30.0, 30.0, 21)
+    u, v = np.meshgrid(g, g)
+    uv = np.c_[u.ravel(), v.ravel()]
+    faces = triangle.triangulate(dict(vertices=uv))["triangles"]
+    z = radius - np.sqrt(radius ** 2 - (uv ** 2).sum(axis=1))
+    centre = np.array([0.0, 0.0, radius])
+    p = np.c_[uv, z]
+    return Mesh(centre + scale * (p - centre), faces)
+
+
+@pytest.mark.parametrize("rest_metric, worst_um", [("scan", (20.0, 60.0)), ("cad", (0.0, 5.0)), ("smooth", (0.0, 5.0))])
+def test_cad_rest_metric_removes_a_uniform_membrane_strain(rest_metric: str, worst_um: tuple) -> None:
+    # The free state is the nominal cap (R 200 mm) grown by a uniform strain of 1e-3 about the
+    # sphere's centre (0.2 mm along its normals, 30 um at the corners): with the scan as rest shape
+    # the registration keeps the strain (the weak contour pull cannot undo it); measured on the
+    # CAD through the closest points, the rest metric is the nominal one and the strain is undone;
+    # released as a low-order strain field ("smooth"), the contour pull undoes it too.
+    cad = _sphere_patch(200.0, 1.0)
+    scan = _sphere_patch(200.0, 1.0 + 1e-3)
+    reg = SheetRegistrar(rest_metric=rest_metric)
+    reg.prepare(scan, cad, SurfaceQuery(cad))
+    out = reg.register({"stiffness": 1e4, "boundary": 1.0})
+    err = 1e3 * np.linalg.norm(out.vertices - cad.vertices, axis=1).max()
+    assert worst_um[0] <= err <= worst_um[1], err
+
+
+@pytest.mark.parametrize("bad", [dict(rest_metric="nominal"), dict(strain_release=0.0), dict(strain_release=1.5)])
+def test_bad_rest_metric_options(bad: dict) -> None:
+    with pytest.raises(InputError, match="sheet registrar"):
+        SheetRegistrar(**bad)
