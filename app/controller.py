@@ -25,10 +25,13 @@ from PySide6.QtCore import QObject, QSettings, Signal
 from bofr_core import pipeline, session
 from bofr_core.data import demo_case
 from bofr_core.errors import Cancelled, InputError
+from bofr_core.units import UnitsMismatch
 from bofr_core.mesh import Mesh
 from bofr_core.progress import Progress
+from bofr_core.scan_part import load_scan
 
 from . import worker as workers
+from .banner import status_note
 from .results import EXPORTERS, error_text, member_summary, preload_core
 
 ROLES = ("cad", "scan")
@@ -72,6 +75,8 @@ class SessionController(QObject):
     saved = Signal(object)  # dict name -> path
     error = Signal(str, str)  # title, message
     status = Signal(str)
+    unitsOffered = Signal(str, object, object)  # the refusal, the CAD's and the scan's likely unit (or None)
+    unitsChanged = Signal(str, str)  # role, the unit its file is read in
 
     def __init__(self, store: Optional[QSettings] = None, parent: Optional[QObject] = None) -> None:
         super().__init__(parent)
@@ -86,6 +91,9 @@ class SessionController(QObject):
         self._member_busy = False
         self._pending_member: Optional[int] = None
         self._tmp: Optional[tempfile.TemporaryDirectory] = None
+        self.units: dict[str, str] = {r: "mm" for r in ROLES}  # the unit each input file is in (converted to mm)
+        self._last_settings: Optional[pipeline.InspectionSettings] = None
+        self._units_offer: Optional[tuple] = None
         preload_core()
 
     # ------------------------------------------------------------------ state
@@ -141,6 +149,9 @@ class SessionController(QObject):
         relay.deleteLater()
         if not self.busy:
             self.busyChanged.emit(False)
+            offer, self._units_offer = self._units_offer, None
+            if offer is not None:  # now that nothing runs, the answer may start the run again
+                self.unitsOffered.emit(*offer)
 
     def _report_failure(self, exc: BaseException) -> None:
         self.error.emit("BOFR Inspect", error_text(exc))
@@ -171,6 +182,7 @@ class SessionController(QObject):
         def ok(result: tuple) -> None:
             mesh, info = result
             self.paths[role], self.meshes[role], self.infos[role] = p, mesh, info
+            self._set_unit(role, "mm")  # a new file: millimetres until a run says otherwise
             self.add_recent(p)
             if self.inspection is not None:  # it was computed from the previous input
                 self.inspection = None
@@ -182,7 +194,8 @@ class SessionController(QObject):
             self.status.emit(f"could not open {p.name}")
             self.error.emit(f"Cannot open the {role.upper()}", error_text(exc))
 
-        self._start(pipeline.load_mesh, p, on_success=ok, on_failure=bad)
+        # the scan may be a point cloud (meshed with every point a vertex); the CAD a STEP/IGES B-rep
+        self._start(load_scan if role == "scan" else pipeline.load_mesh, p, on_success=ok, on_failure=bad)
 
     def open_demo(self) -> None:
         """Open the bundled demo case (or a synthetic case A1 if it is missing)."""
@@ -230,13 +243,15 @@ class SessionController(QObject):
         if not all(self.paths[r] for r in ROLES):
             self.error.emit("BOFR Inspect", "open a CAD and a SCAN first")
             return False
-        s = pipeline.InspectionSettings.from_dict(settings.to_dict())
         try:
+            s = pipeline.InspectionSettings.from_dict(settings.to_dict(), "the settings")
+            s.cad_units, s.scan_units = self.units["cad"], self.units["scan"]
             s.validate()
             pipeline.make_registrar(s)  # bounds are checked here
         except (InputError, ImportError) as exc:
             self.error.emit("Settings", error_text(exc))
             return False
+        self._last_settings = settings
         self.run_state = RunState(total=int(s.evals), method=s.method)
         self._run_worker = self._start(
             pipeline.run_inspection, self.paths["cad"], self.paths["scan"], s, with_progress=True, in_process=True,
@@ -287,7 +302,8 @@ class SessionController(QObject):
         stopped = (f", stopped {st.cancel_latency:.1f} s after Cancel"
                    if cancelled and st is not None and st.cancel_latency is not None else "")
         self.status.emit(f"inspection {'cancelled' if cancelled else 'finished'}: {n} evaluations, "
-                         f"member {insp.selected} shown ({insp.timing.get('total_s', 0.0):.1f} s{stopped})")
+                         f"member {insp.selected} shown ({insp.timing.get('total_s', 0.0):.1f} s{stopped})"
+                         + status_note(insp))
 
     def _run_failed(self, exc: BaseException) -> None:
         self._run_worker = None
@@ -297,7 +313,24 @@ class SessionController(QObject):
             self.status.emit("cancelled before any evaluation finished: nothing to show")
             return
         self.runEnded.emit("failed")
+        if (isinstance(exc, UnitsMismatch) and (exc.cad_unit or exc.scan_unit)
+                and set(self.units.values()) == {"mm"}):
+            self._units_offer = (str(exc), exc.cad_unit, exc.scan_unit)  # offered once the worker is done
+            return
         self.error.emit("Inspection failed", error_text(exc))
+
+    def convert_and_run(self, cad_unit: Optional[str], scan_unit: Optional[str]) -> bool:
+        """Read the inputs in these units (converted to mm) from now on, and run the last run again."""
+        for role, unit in (("cad", cad_unit), ("scan", scan_unit)):
+            self._set_unit(role, unit or "mm")
+        if self._last_settings is None:
+            return False
+        return self.start_run(self._last_settings)
+
+    def _set_unit(self, role: str, unit: str) -> None:
+        if self.units[role] != unit:
+            self.units[role] = unit
+            self.unitsChanged.emit(role, unit)
 
     def _report_cancel_latency(self) -> None:
         st = self.run_state
@@ -309,7 +342,8 @@ class SessionController(QObject):
         """Make ``insp`` the session's inspection and show it (GUI thread, nothing
         running on it). ``inputs``: also show its CAD and scan as the inputs."""
         if inputs:
-            for role, mesh, info in (("cad", insp.cad, insp.cad_info), ("scan", insp.scan, insp.scan_info)):
+            scan = insp.input_scan if insp.input_scan is not None else insp.scan  # as read, clutter included
+            for role, mesh, info in (("cad", insp.cad, insp.cad_info), ("scan", scan, insp.scan_info)):
                 self.meshes[role], self.infos[role] = mesh, info
                 self.paths[role] = Path(info.path) if info.path and Path(info.path).exists() else None
                 self.inputChanged.emit(role, mesh, info)
@@ -397,7 +431,7 @@ class SessionController(QObject):
             self.add_recent(folder)
             self.adopt(insp)
             self.runEnded.emit("reopened")
-            self.status.emit(f"session {folder} reopened: member {insp.selected} shown")
+            self.status.emit(f"session {folder} reopened: member {insp.selected} shown" + status_note(insp))
 
         def bad(exc: BaseException) -> None:
             self.error.emit("Cannot open the session", error_text(exc))

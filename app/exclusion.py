@@ -130,8 +130,8 @@ class ExclusionPanel(QGroupBox):
         self.clear.setToolTip("Give back every vertex excluded by hand (the next run includes them)")
         self.clear.clicked.connect(self.clearRequested)
         row = QHBoxLayout()
-        row.addWidget(self.undo)
-        row.addWidget(self.clear)
+        for button in (self.undo, self.clear):
+            row.addWidget(button)
         row.addStretch(1)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(6, 4, 6, 4)

@@ -53,7 +53,10 @@ class InputBox(QGroupBox):
         self.warnings.setWordWrap(True)
         self.warnings.setStyleSheet("color: #a35200;")
         self.open_button = QPushButton("Open...")
-        self.open_button.setToolTip(f"Open the {title} mesh (STL, OFF, PLY, OBJ, VTK, VTP; millimetres)")
+        kinds = ("a STEP/IGES B-rep or a mesh" if role == "cad" else "a mesh or a point cloud (XYZ, ASC, PTS, TXT, "
+                 "PLY without faces)")
+        self.open_button.setToolTip(f"Open the {title}: {kinds} (STL, OFF, PLY, OBJ, VTK, VTP; millimetres); "
+                                    "or drop the file here")
         self.open_button.clicked.connect(lambda: self.openRequested.emit(self.role))
         top = QHBoxLayout()
         top.addWidget(self.name, 1)
@@ -63,6 +66,23 @@ class InputBox(QGroupBox):
         lay.addLayout(top)
         lay.addWidget(self.stats)
         lay.addWidget(self.warnings)
+        self.units = QLabel("")  # shown once the file is read in other units than mm
+        self.units.setVisible(False)
+        self.unit, self._warns = "mm", []
+        lay.addWidget(self.units)
+
+    def show_units(self, unit: str) -> None:
+        """Say that the file is read in ``unit`` (``"mm"``: nothing to say); the reader's
+        "is the file in metres?" warning is then answered and no longer shown."""
+        self.unit = unit
+        self.units.setText(f"read in {UNIT_NAMES.get(unit, unit)}, converted to millimetres for the inspection")
+        self.units.setVisible(unit != "mm")
+        self._show_warnings()
+
+    def _show_warnings(self) -> None:
+        warns = [w for w in self._warns if self.unit == "mm" or "is the file in " not in w]
+        self.warnings.setText("\n".join(f"warning: {w}" for w in warns))
+        self.warnings.setVisible(bool(warns))
 
     def show_input(self, mesh: Mesh, info: Any) -> None:
         """Describe a mesh read by ``pipeline.load_mesh``."""
@@ -71,9 +91,8 @@ class InputBox(QGroupBox):
         ext = mesh.bounds[1] - mesh.bounds[0]
         self.stats.setText(f"{mesh.n_vertices:,} vertices, {mesh.n_faces:,} triangles\n"
                            f"{ext[0]:.1f} x {ext[1]:.1f} x {ext[2]:.1f} mm (diagonal {mesh.size:.1f} mm)")
-        warns = list((info.validation or {}).get("warnings", []))
-        self.warnings.setText("\n".join(f"warning: {w}" for w in warns))
-        self.warnings.setVisible(bool(warns))
+        self._warns = list((info.validation or {}).get("warnings", []))
+        self._show_warnings()
 
     def dragEnterEvent(self, event: QDragEnterEvent) -> None:  # noqa: N802 (Qt)
         if any(p.is_file() for p in dropped_paths(event)):
@@ -84,6 +103,17 @@ class InputBox(QGroupBox):
         if files:
             self.fileDropped.emit(self.role, str(files[0]))
             event.acceptProposedAction()
+
+
+UNIT_NAMES = {"mm": "millimetres", "m": "metres", "in": "inches"}
+
+
+def units_question(message: str, cad_unit: Optional[str], scan_unit: Optional[str]) -> str:
+    """The question asked when a run was refused for units (:class:`bofr_core.units.UnitsMismatch`):
+    ``message`` and "Convert the CAD from metres and run again?"."""
+    parts = [f"the {'CAD' if role == 'cad' else 'scan'} from {UNIT_NAMES.get(u, u)}"
+             for role, u in (("cad", cad_unit), ("scan", scan_unit)) if u and u != "mm"]
+    return f"{message}\n\nConvert {' and '.join(parts)} and run again?"
 
 
 class InputsPanel(QWidget):

@@ -7,7 +7,15 @@ optionally opens inputs, runs an inspection and saves screenshots (for the
 README and for smoke tests under Xvfb)::
 
     bofr-gui [CAD SCAN] [--demo] [--run] [--evals N] [--method M]
+             [--scale surface|tolerance] [--probe [NAME=]X,Y,Z] [--section x=240]
              [--screenshot window.png] [--quit] [--version]
+
+``--scale``, ``--probe`` and ``--section`` are the CLI's (``bofr inspect``):
+the run shows them. The README's screenshot (docs/screenshot.png) is made so::
+
+    xvfb-run -a -s "-screen 0 1600x1000x24" bofr-gui --demo --run --scale surface
+        --probe P1=150,90,0 --probe P2=400,280,0 --section x=240 --section y=180
+        --screenshot docs/screenshot.png --quit                  (one line)
 
 With ``--run --quit`` the exit code says how the run ended (0 finished, 1
 failed or cancelled), which the packaging check uses on the frozen bundle.
@@ -34,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run", action="store_true", help="start the inspection once both inputs are open")
     p.add_argument("--evals", type=int, help="evaluation budget of that run (default: the remembered setting)")
     p.add_argument("--method", help="method of that run (sheet, bofr2, bofr1)")
+    p.add_argument("--scale", choices=["tolerance", "surface"], help="that run's deviation colour scale")
+    p.add_argument("--probe", action="append", metavar="[NAME=]X,Y,Z", help="a callout of that run (CAD frame, mm)")
+    p.add_argument("--section", action="append", metavar="x=240|X1,Y1,Z1:X2,Y2,Z2",
+                   help="a cross-section of that run (shown in the Sections panel)")
     p.add_argument("--screenshot", metavar="PNG", help="after the run, save a picture of the whole window")
     p.add_argument("--quit", action="store_true",
                    help="quit after the run (and the screenshot); the exit code is 1 unless the run finished")
@@ -109,12 +121,22 @@ def _script(app, win, args: argparse.Namespace, ended: dict[str, str]) -> None:
         if args.method:
             s.method = args.method
         win.settings_panel.set_settings(s)  # show what runs
+        if args.scale or args.probe or args.section:
+            from dataclasses import replace
+
+            from bofr_core.measure.annotations import cli_requests
+
+            extra = cli_requests(args.scale, None, None, args.probe, args.section)
+            win.controller.start_run(win.exclusion.apply_to(replace(win.settings_panel.settings(), **extra)))
+            return
         win.run()
 
     def finish(status: str) -> None:
         ended["status"] = status
 
         def shoot() -> None:
+            if args.section:
+                win.docks["sections"].raise_()
             if args.screenshot:
                 win.grab().save(args.screenshot)
                 print(f"wrote {args.screenshot}")

@@ -5,12 +5,16 @@ Layout, menus, toolbar, docks and the wiring between the controller's
 signals and the widgets. No algorithm and no state beyond what Qt needs: the
 session lives in :class:`app.controller.SessionController`.
 
-Central: the 3D view. Left dock: inputs, run, settings. Right docks: the
-colour scale editor and the live Pareto front. Bottom docks (tabs): the
-defects table, the probe readout with the callouts, the cross-sections. The
+Central: the warning banner over the 3D view. Left dock: inputs, run, the
+excluded vertices, settings. Right docks: the colour scale editor and the
+live Pareto front. Bottom docks (tabs): the defects table, the probe readout
+with the callouts, the cross-sections, the parts of a batch folder. The
 inspector's tools (scale, callouts, sections) live in
 :class:`app.annotations.AnnotationsModel` and go into the inspection's
 settings when the session is saved or exported.
+
+About 500 lines: the layout, the actions and their wiring stay in one place;
+panels, tools and file roles are modules of their own.
 """
 from __future__ import annotations
 
@@ -19,16 +23,21 @@ from typing import Optional
 
 from PySide6.QtCore import QSettings, Qt
 from PySide6.QtGui import QAction, QCloseEvent, QDragEnterEvent, QDropEvent, QKeySequence
-from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBox, QScrollArea, QStyle,
-                               QVBoxLayout, QWidget)
+from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBox, QScrollArea, QStyle, QVBoxLayout,
+                               QWidget)
 
 from bofr_core import __version__
 from bofr_core.pipeline import Inspection
 
 from .annotations import AnnotationsModel
+from .banner import WarningBanner
+from .batch_view import BatchView
 from .callouts_panel import CalloutsPanel
 from .controller import SessionController
 from .defects_table import DefectsTable
+from .exclusion import ExclusionTool
+from .file_roles import (CAD_FILTER, FILTERS, MESH_FILTER, SCAN_FILTER, name_hint, role_for,  # noqa: F401
+                         role_hint, tip_qt_buttons)
 from .inputs_panel import InputsPanel, RunPanel, dropped_paths
 from .pareto_plot import ParetoPlot
 from .results import member_summary
@@ -37,23 +46,7 @@ from .scene_view import SceneView
 from .section_view import SectionsPanel
 from .settings_panel import SettingsPanel
 
-MESH_FILTER = "Meshes (*.stl *.ply *.off *.obj *.vtk *.vtp);;All files (*)"
 TITLE = "BOFR Inspect"
-
-
-def name_hint(path: Path) -> Optional[str]:
-    """``"cad"`` or ``"scan"`` when the file name says so, else None."""
-    n = path.stem.lower()
-    if "cad" in n or "nominal" in n:
-        return "cad"
-    if "scan" in n:
-        return "scan"
-    return None
-
-
-def role_for(path: Path, empty: list[str]) -> str:
-    """Which input a dropped file most likely is: by its name, else the first empty slot."""
-    return name_hint(path) or (empty[0] if empty else "scan")
 
 
 class MainWindow(QMainWindow):
@@ -77,13 +70,21 @@ class MainWindow(QMainWindow):
         self._closed = False
 
         self.scene = SceneView()
-        self.setCentralWidget(self.scene)
+        self.banner = WarningBanner()
+        central = QWidget()
+        cl = QVBoxLayout(central)
+        cl.setContentsMargins(0, 0, 0, 0)
+        cl.setSpacing(0)
+        cl.addWidget(self.banner)
+        cl.addWidget(self.scene, 1)
+        self.setCentralWidget(central)
         self.inputs, self.run_panel, self.settings_panel = InputsPanel(), RunPanel(), SettingsPanel()
         self.settings_panel.restore(self.store)
+        self.exclusion = ExclusionTool(self.scene, self.controller, self)
         left = QWidget()
         ll = QVBoxLayout(left)
         ll.setContentsMargins(2, 2, 2, 2)
-        for w in (self.inputs, self.run_panel, self.settings_panel):
+        for w in (self.inputs, self.run_panel, self.exclusion.panel, self.settings_panel):
             ll.addWidget(w)
         scroll = QScrollArea()
         scroll.setWidgetResizable(True)
@@ -96,6 +97,7 @@ class MainWindow(QMainWindow):
         self.scale_editor = ScaleEditor()
         self.callouts = CalloutsPanel()
         self.sections = SectionsPanel()
+        self.batch = BatchView()
         self._load_annotations = False
         self.docks = {
             "inspection": self._dock("Inspection", scroll, Qt.DockWidgetArea.LeftDockWidgetArea),
@@ -104,9 +106,11 @@ class MainWindow(QMainWindow):
             "defects": self._dock("Defects", self.defects, Qt.DockWidgetArea.BottomDockWidgetArea),
             "callouts": self._dock("Probe and callouts", self.callouts, Qt.DockWidgetArea.BottomDockWidgetArea),
             "sections": self._dock("Sections", self.sections, Qt.DockWidgetArea.BottomDockWidgetArea),
+            "batch": self._dock("Batch", self.batch, Qt.DockWidgetArea.BottomDockWidgetArea),
         }
         self.tabifyDockWidget(self.docks["defects"], self.docks["callouts"])
         self.tabifyDockWidget(self.docks["callouts"], self.docks["sections"])
+        self.tabifyDockWidget(self.docks["sections"], self.docks["batch"])
         self.docks["defects"].raise_()
         self._make_actions()
         self._make_menus()
@@ -121,6 +125,7 @@ class MainWindow(QMainWindow):
         self.statusBar().showMessage("Open a CAD and a SCAN (File menu, toolbar or drag and drop), "
                                      "or Help > Open demo case")
         self._update_actions()
+        tip_qt_buttons(self)  # every control says what it does, Qt's own buttons too
 
     def _dock(self, title: str, widget: QWidget, area: Qt.DockWidgetArea) -> QDockWidget:
         d = QDockWidget(title, self)
@@ -152,6 +157,9 @@ class MainWindow(QMainWindow):
                                       "Open the free-state scan mesh", sp.SP_FileDialogStart),
             "open_session": self._action("Open session...", self.ask_open_session, None,
                                          "Reopen a saved inspection folder without recomputing"),
+            "open_batch": self._action("Open &batch folder...", self.ask_open_batch, "Ctrl+B",
+                                       "List the parts of a folder written by 'bofr batch' with their verdicts; "
+                                       "open one to inspect it"),
             "save_session": self._action("Save session...", self.ask_save_session, QKeySequence.StandardKey.Save,
                                          "Save the inspection (registered.ply, result.json, members.npz) to a "
                                          "folder", sp.SP_DialogSaveButton),
@@ -171,10 +179,16 @@ class MainWindow(QMainWindow):
             "accept": self._action("&Accept recommended", c.accept_recommended, "Ctrl+R",
                                    "Show the search's recommended member again", sp.SP_DialogApplyButton),
             "defaults": self._action("Reset settings to defaults", self.settings_panel.reset_defaults),
-            "top": self._action("Top view", self.scene.view_top, "Ctrl+1"),
-            "iso": self._action("Isometric view", self.scene.view_iso, "Ctrl+2"),
-            "front": self._action("Front view", self.scene.view_front, "Ctrl+3"),
-            "reset_camera": self._action("Reset camera", self.scene.reset_camera, "Ctrl+0"),
+            "top": self._action("Top view", self.scene.view_top, "Ctrl+1", "View from above, along -Z (Ctrl+1)"),
+            "iso": self._action("Isometric view", self.scene.view_iso, "Ctrl+2", "Isometric view (Ctrl+2)"),
+            "front": self._action("Front view", self.scene.view_front, "Ctrl+3",
+                                  "View from the front, along +Y (Ctrl+3)"),
+            "reset_camera": self._action("Fit to view", self.scene.reset_camera, "Ctrl+0",
+                                         "Fit every shown mesh in the view (Ctrl+0)"),
+            "measure": self._action("Measure distance", self.scene.measure.toggle, "Ctrl+M",
+                                    "Measure the distance between two points clicked on the part (Ctrl+M)"),
+            "exclude": self._action("Exclude vertices (box)", self.scene.exclude.toggle, "Ctrl+E",
+                                    "Drag boxes over scan vertices to leave them out of the next run (Ctrl+E)"),
             "demo": self._action("Open &demo case", c.open_demo, None, "Open the bundled demo CAD and SCAN"),
             "about": self._action("About BOFR Inspect", self.about),
         }
@@ -192,7 +206,7 @@ class MainWindow(QMainWindow):
             f.addAction(a[k])
         self.recent_menu = f.addMenu("Open &recent")
         f.addSeparator()
-        for k in ("open_session", "save_session"):
+        for k in ("open_session", "save_session", "open_batch"):
             f.addAction(a[k])
         f.addSeparator()
         for k in ("export_mesh", "export_json", "export_report", "screenshot"):
@@ -204,6 +218,9 @@ class MainWindow(QMainWindow):
             r.addAction(a[k])
         v = mb.addMenu("&View")
         for k in ("top", "front", "iso", "reset_camera"):
+            v.addAction(a[k])
+        v.addSeparator()
+        for k in ("measure", "exclude"):
             v.addAction(a[k])
         v.addSeparator()
         for d in self.docks.values():
@@ -241,11 +258,16 @@ class MainWindow(QMainWindow):
         c.recentChanged.connect(self._fill_recent)
         c.error.connect(self.show_error)
         c.status.connect(lambda s: self.statusBar().showMessage(s))
+        c.unitsOffered.connect(self.offer_units)
+        c.unitsChanged.connect(lambda role, unit: self.inputs.boxes[role].show_units(unit))
         self.pareto.memberSelected.connect(c.select_member)
         self.pareto.acceptRecommended.connect(c.accept_recommended)
         self.defects.locationRequested.connect(self.scene.focus_on)
         self.run_panel.runRequested.connect(self.run)
         self.run_panel.cancelRequested.connect(c.cancel_run)
+        self.batch.browseRequested.connect(self.ask_open_batch)
+        self.batch.openRequested.connect(self.controller.open_session)
+        self.batch.error.connect(self.show_error)
         for box in self.inputs.boxes.values():
             box.openRequested.connect(self.ask_open)
             box.fileDropped.connect(lambda role, p: self.controller.open_input(role, p))
@@ -301,6 +323,7 @@ class MainWindow(QMainWindow):
         self._update_actions()
 
     def _on_cleared(self) -> None:
+        self.banner.show_inspection(None)
         self.annotations.clear()
         self.scene.clear_member()
         self.defects.clear()
@@ -330,6 +353,7 @@ class MainWindow(QMainWindow):
             self.scale_editor.set_spec(self.annotations.scale_spec)
         self._load_annotations = False
         self.scene.show_member(insp)
+        self.banner.show_inspection(insp)
         self.defects.set_report(insp.defects.to_dict(), float(insp.settings.tolerance))
         self.pareto.set_selected(insp.selected)
         self.statusBar().showMessage(member_summary(insp))
@@ -347,19 +371,22 @@ class MainWindow(QMainWindow):
             a[k].setEnabled(has)
         a["export_report"].setEnabled(has and c.report_available())
         a["open_session"].setEnabled(c.session_reopen_available() and not c.busy)
-        for k in ("open_cad", "open_scan", "demo"):
+        for k in ("open_cad", "open_scan", "demo", "open_batch"):
             a[k].setEnabled(not c.running)
         self.settings_panel.setEnabled(not c.running)
 
     # ------------------------------------------------------------------ commands
     def run(self) -> None:
         self.settings_panel.save(self.store)
-        self.controller.start_run(self.settings_panel.settings())
+        self.controller.start_run(self.exclusion.apply_to(self.settings_panel.settings()))
 
     def open_path(self, path: Path) -> None:
-        """Open a recent or dropped file (as CAD or SCAN) or session folder."""
+        """Open a recent or dropped file (as CAD or SCAN), session folder or batch folder."""
         if path.is_dir():
-            self.controller.open_session(path)
+            if (path / "batch.json").is_file():
+                self.open_batch(path)
+            else:
+                self.controller.open_session(path)
             return
         empty = [r for r in ("cad", "scan") if self.controller.meshes[r] is None]
         self.controller.open_input(role_for(path, empty), path)
@@ -371,7 +398,7 @@ class MainWindow(QMainWindow):
         self.store.setValue("paths/last_dir", str(Path(p).parent if Path(p).is_file() else Path(p)))
 
     def ask_open(self, role: str) -> None:
-        p, _ = QFileDialog.getOpenFileName(self, f"Open the {role.upper()}", self._last_dir(), MESH_FILTER)
+        p, _ = QFileDialog.getOpenFileName(self, f"Open the {role.upper()}", self._last_dir(), FILTERS[role])
         if p:
             self._remember_dir(p)
             self.controller.open_input(role, p)
@@ -381,6 +408,20 @@ class MainWindow(QMainWindow):
         if d:
             self._remember_dir(d)
             self.controller.open_session(d)
+
+    def ask_open_batch(self) -> None:
+        d = QFileDialog.getExistingDirectory(self, "Open a batch folder (written by bofr batch)", self._last_dir())
+        if d:
+            self._remember_dir(d)
+            self.open_batch(d)
+
+    def open_batch(self, folder) -> None:
+        """Show the parts of the batch in ``folder`` in the Batch panel."""
+        if self.batch.load(folder):
+            self.docks["batch"].show()
+            self.docks["batch"].raise_()
+            self.statusBar().showMessage(f"batch {folder}: {len(self.batch.batch.parts)} parts; "
+                                         "double-click one to open it")
 
     def ask_save_session(self) -> None:
         d = QFileDialog.getExistingDirectory(self, "Save the inspection session to a folder", self._last_dir())
@@ -432,6 +473,14 @@ class MainWindow(QMainWindow):
     def show_error(self, title: str, message: str) -> None:
         QMessageBox.critical(self, title, message)
 
+    def offer_units(self, message: str, cad_unit: Optional[str], scan_unit: Optional[str]) -> None:
+        """A run refused because the inputs are in other units: offer to convert them and run again."""
+        from .inputs_panel import units_question
+
+        answer = QMessageBox.question(self, "Units of the inputs", units_question(message, cad_unit, scan_unit))
+        if answer == QMessageBox.StandardButton.Yes:
+            self.controller.convert_and_run(cad_unit, scan_unit)
+
     def about(self) -> None:
         QMessageBox.about(self, "About BOFR Inspect",
                           f"<b>BOFR Inspect {__version__}</b><p>Fixtureless inspection of compliant parts by "
@@ -446,9 +495,9 @@ class MainWindow(QMainWindow):
         paths = dropped_paths(event)
         dirs = [p for p in paths if p.is_dir()]
         if dirs:
-            self.controller.open_session(dirs[0])
+            self.open_path(dirs[0])
         files = [p for p in paths if p.is_file()][:2]
-        if len(files) == 2 and name_hint(files[0]) is None and name_hint(files[1]) is None:
+        if len(files) == 2 and role_hint(files[0]) is None and role_hint(files[1]) is None:
             self.controller.open_input("cad", files[0])  # two anonymous files: CAD then SCAN
             self.controller.open_input("scan", files[1])
         else:

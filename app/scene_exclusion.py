@@ -170,8 +170,8 @@ class ExclusionLayer:
                                   smooth_shading=True, pickable=False, render=False, reset_camera=False)
         ids = self.manual[self.manual < self.n_input]
         if ids.size:
-            self.plotter.add_mesh(pv.PolyData(self.positions[ids]), name="manual", color=MANUAL_COLOR, point_size=5,
-                                  render_points_as_spheres=True, pickable=False, render=False, reset_camera=False)
+            self.plotter.add_mesh(pv.PolyData(self.positions[ids]), name="manual", color=MANUAL_COLOR, point_size=3,
+                                  pickable=False, render=False, reset_camera=False)
 
     def show_manual(self, ids: Any) -> None:
         """The vertices selected by hand (input indices)."""

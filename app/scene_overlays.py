@@ -159,3 +159,20 @@ def draw_holes(plotter: Any, m: Any) -> None:
                   f"{'PASS' if passed else 'FAIL'}" for h in hs]
         plotter.add_point_labels(pts, labels, name=name, font_size=11, text_color=color, point_color=color,
                                  point_size=7, shape_opacity=0.6, always_visible=True, render=False)
+
+
+def draw_focus(plotter: Any, center: Sequence[float], radius: float) -> None:
+    """Point the camera at ``center`` (mm) from ``radius``-proportional distance, keeping its
+    direction, and mark it with a wire sphere (actor ``focus``)."""
+    c = np.asarray(center, dtype=float)
+    cam = plotter.camera
+    d = np.asarray(cam.position) - np.asarray(cam.focal_point)
+    n = np.linalg.norm(d)
+    d = d / n if n > 0 else np.array([0.0, 0.0, 1.0])
+    r = max(float(radius), 1.0)
+    cam.focal_point = c.tolist()
+    cam.position = (c + d * r * 4.0).tolist()
+    marker = pv.Sphere(radius=r, center=c, theta_resolution=24, phi_resolution=12)
+    plotter.add_mesh(marker, name="focus", style="wireframe", color="#202020", opacity=0.2, line_width=1,
+                     render=False, reset_camera=False)
+    plotter.reset_camera_clipping_range()

@@ -27,15 +27,15 @@ import numpy as np
 import pyvista as pv
 from pyvistaqt import QtInteractor
 from PySide6.QtCore import QTimer, Signal
-from PySide6.QtWidgets import QCheckBox, QComboBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
+from PySide6.QtWidgets import QCheckBox, QComboBox, QHBoxLayout, QLabel, QToolButton, QVBoxLayout, QWidget
 
 from bofr_core.measure.colour_scale import ColourScale, fill_lookup_table, tolerance_scale
 from bofr_core.mesh import Mesh
 from bofr_core.pipeline import Inspection
 
 from .scene_exclusion import BoxSelector, ExclusionLayer
-from .scene_overlays import (HINTS, display_position, draw_callouts, draw_holes, draw_measure, draw_probe,
-                             draw_regions, draw_sections, mapped_colours, pick_point)
+from .scene_overlays import (HINTS, display_position, draw_callouts, draw_focus, draw_holes, draw_measure,
+                             draw_probe, draw_regions, draw_sections, mapped_colours, pick_point)
 
 COLOR_MODES = ("deviation", "strain", "plain")
 CAD_COLOR, SCAN_COLOR, REG_COLOR = "#b0b7c0", "#e8a33d", "#d8d8d8"
@@ -112,25 +112,28 @@ class SceneView(QWidget):
         row.addStretch(1)
         self.buttons = {}
         for key, text, tip, slot in (
-            ("top", "Top", "View from above (along -Z)", self.view_top),
-            ("front", "Front", "View from the front (along +Y)", self.view_front),
-            ("iso", "Iso", "Isometric view", self.view_iso),
-            ("reset", "Fit", "Fit every shown mesh in the view", self.reset_camera),
+            ("top", "Top", "View from above, along -Z (Ctrl+1)", self.view_top),
+            ("front", "Front", "View from the front, along +Y (Ctrl+3)", self.view_front),
+            ("iso", "Iso", "Isometric view (Ctrl+2)", self.view_iso),
+            ("reset", "Fit", "Fit every shown mesh in the view (Ctrl+0)", self.reset_camera),
         ):
-            b = QPushButton(text)
+            b = QToolButton()
+            b.setText(text)
             b.setToolTip(tip)
             b.clicked.connect(slot)
             row.addWidget(b)
             self.buttons[key] = b
-        self.measure = QPushButton("Measure")
+        self.measure = QToolButton()
+        self.measure.setText("Measure")
         self.measure.setCheckable(True)
-        self.measure.setToolTip("Measure the distance between two points clicked on the part")
+        self.measure.setToolTip("Measure the distance between two points clicked on the part (Ctrl+M)")
         self.measure.toggled.connect(lambda on: self.set_pick_mode("measure" if on else "probe"))
         row.addWidget(self.measure)
-        self.exclude = QPushButton("Exclude")
+        self.exclude = QToolButton()
+        self.exclude.setText("Exclude")
         self.exclude.setCheckable(True)
         self.exclude.setToolTip("Exclude scan vertices by hand: drag a box over the part (Ctrl+drag gives them "
-                                "back); run the inspection again to apply")
+                                "back); run the inspection again to apply (Ctrl+E)")
         self.exclude.toggled.connect(lambda on: self.set_pick_mode("exclude" if on else "probe"))
         row.addWidget(self.exclude)
         self.hint = QLabel(HINTS["probe"])
@@ -342,6 +345,8 @@ class SceneView(QWidget):
         self._section_first = None
         self.hint.setText(HINTS[self.pick_mode])
         self.box.set_enabled(self.pick_mode == "exclude")
+        if self.pick_mode == "exclude" and self.member is None and self.meshes["scan"] is not None:
+            self.show_scan.setChecked(True)  # before a run the box selects on the scan as read: show it
         for button, own in ((self.measure, "measure"), (self.exclude, "exclude")):
             button.blockSignals(True)
             button.setChecked(self.pick_mode == own)
@@ -470,18 +475,7 @@ class SceneView(QWidget):
     def focus_on(self, center: Sequence[float], radius: float) -> None:
         """Point the camera at ``center`` (mm) from ``radius``-proportional distance,
         marking it with a wire sphere."""
-        c = np.asarray(center, dtype=float)
-        cam = self.plotter.camera
-        d = np.asarray(cam.position) - np.asarray(cam.focal_point)
-        n = np.linalg.norm(d)
-        d = d / n if n > 0 else np.array([0.0, 0.0, 1.0])
-        r = max(float(radius), 1.0)
-        cam.focal_point = c.tolist()
-        cam.position = (c + d * r * 4.0).tolist()
-        marker = pv.Sphere(radius=r, center=c, theta_resolution=24, phi_resolution=12)
-        self.plotter.add_mesh(marker, name="focus", style="wireframe", color="#202020", opacity=0.2,
-                              line_width=1, render=False, reset_camera=False)
-        self.plotter.reset_camera_clipping_range()
+        draw_focus(self.plotter, center, radius)
         self.render()
 
     def screenshot(self, path: str | Path) -> Path:

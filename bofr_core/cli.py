@@ -7,8 +7,10 @@
 ``bofr synth``     write a virtual case study with known defects.
 ``bofr batch``     inspect many scans of one part on Dask: summary.csv and a trend report.
 
-Exit codes: 0 ok, 2 bad input (message on stderr), 1 other failure, 130
-cancelled (Ctrl-C).
+Exit codes: 0 ok; 2 a user's mistake (a bad file, flag, zone file or output
+folder: one line on stderr naming it); 1 another failure ("internal error ...
+please report it" only for a bug); 130 stopped by SIGINT (Ctrl-C), 143 by
+SIGTERM (one line; nothing half-done is written: :mod:`bofr_core.cli_signals`).
 """
 from __future__ import annotations
 
@@ -16,25 +18,27 @@ import argparse
 import sys
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Optional, Sequence, TextIO
+from typing import TYPE_CHECKING, Any, Optional, Sequence, TextIO
 
 from . import __version__
 from .errors import BofrError, Cancelled, InputError
-from .progress import Progress
+from .progress import CancelToken, Progress, check
 
 if TYPE_CHECKING:
     from .pipeline import Inspection, InspectionSettings
 
-EXIT_OK, EXIT_FAILURE, EXIT_INPUT, EXIT_CANCELLED = 0, 1, 2, 130
+EXIT_OK, EXIT_FAILURE, EXIT_INPUT, EXIT_CANCELLED = 0, 1, 2, 130  # 143 for SIGTERM
 
 
 class ProgressPrinter:
     """Progress lines on stderr: rewritten in place on a terminal, one line per
     event (throttled) otherwise."""
 
-    def __init__(self, stream: TextIO = sys.stderr, quiet: bool = False, min_interval: float = 0.5) -> None:
+    def __init__(self, stream: TextIO = sys.stderr, quiet: bool = False, min_interval: float = 0.5,
+                 cancel: Optional[CancelToken] = None) -> None:
         self.stream = stream
         self.quiet = quiet
+        self.cancel = cancel  # once set, every progress event stops the computation (raises Cancelled)
         self.tty = bool(getattr(stream, "isatty", lambda: False)())
         self.t0 = time.perf_counter()
         self.last = 0.0
@@ -42,6 +46,7 @@ class ProgressPrinter:
         self.width = 0
 
     def __call__(self, ev: Progress) -> None:
+        check(self.cancel)
         if self.quiet:
             return
         now = time.perf_counter()
@@ -76,35 +81,46 @@ def cmd_register(args: argparse.Namespace) -> int:
     from .criteria import evaluate
     from .files import atomic_write_text, to_json
     from .io import write_mesh
-    from .pipeline import load_mesh
+    from .pipeline import in_millimetres, load_mesh
     from .proximity import SurfaceQuery
+    from .schema import REGISTER, check_values
+    from .staging import check_output_file
+    from .units import check_units
 
-    out = Path(args.output)
+    check_values(REGISTER, vars(args))
+    out = check_output_file(args.output)
     if out.suffix.lower() not in (".ply", ".stl"):
         raise InputError(f"-o {out}: the registered scan is written as .ply or .stl")
-    pr = ProgressPrinter(quiet=args.quiet)
+    if args.json is not None:
+        check_output_file(args.json, "--json")
+    cancel = getattr(args, "cancel", None)
+    pr = ProgressPrinter(quiet=args.quiet, cancel=cancel)
     t_all = time.perf_counter()
     t0 = time.perf_counter()
-    cad, cad_info = load_mesh(args.cad)
-    scan, scan_info = load_mesh(args.scan)
     _refuse_overwrite(out, args.cad, args.scan)
     if args.json:
         _refuse_overwrite(Path(args.json), args.cad, args.scan)
+    cad, cad_info = in_millimetres(*load_mesh(args.cad), args.cad_units, "--cad-units")
+    scan, scan_info = in_millimetres(*load_mesh(args.scan), args.scan_units, "--scan-units")
+    check_units(cad, scan, cad_info.name, scan_info.name)
     t_read = time.perf_counter() - t0
     cad_query = SurfaceQuery(cad)
     t0 = time.perf_counter()
-    al = AlignmentResult.identity() if args.no_align else align_rigid(scan, cad, cad_query=cad_query, progress=pr)
+    al = (AlignmentResult.identity() if args.no_align
+          else align_rigid(scan, cad, cad_query=cad_query, progress=pr, cancel=cancel))
     aligned = al.apply(scan.vertices)
     t_align = time.perf_counter() - t0
     t0 = time.perf_counter()
     res = nonrigid_cpd(aligned, cad.vertices, lam=args.lam, beta=args.beta, w=args.w, max_iter=args.max_iter,
-                       tol=args.tol, progress=pr)
+                       tol=args.tol, progress=pr, cancel=cancel)
     t_cpd = time.perf_counter() - t0
     t0 = time.perf_counter()
     rest = scan.copy(vertices=aligned)
     crit = evaluate(rest, res.vertices, cad, noise=args.noise, cad_query=cad_query)
     t_crit = time.perf_counter() - t0
     pr.done()
+    check(cancel)
+    out.parent.mkdir(parents=True, exist_ok=True)
     registered = scan.copy(vertices=res.vertices)
     write_mesh(out, registered, point_data={"distance": crit.reg_to_cad, "strain": crit.vertex_strain},
                comment=f"BOFR Inspect {__version__} nonrigid CPD lam={args.lam} beta={args.beta} w={args.w}")
@@ -112,7 +128,8 @@ def cmd_register(args: argparse.Namespace) -> int:
         "format": "bofr-register-result", "version": __version__, "units": "mm",
         "inputs": {"cad": cad_info.__dict__, "scan": scan_info.__dict__},
         "settings": {"lam": args.lam, "beta": args.beta, "w": args.w, "max_iter": args.max_iter, "tol": args.tol,
-                     "align": not args.no_align, "noise": args.noise},
+                     "align": not args.no_align, "noise": args.noise, "cad_units": args.cad_units,
+                     "scan_units": args.scan_units},
         "alignment": al.to_dict(),
         "iterations": res.iterations, "converged": res.converged,
         "kernel_rank": res.kernel_rank, "kernel_rel_error": res.kernel_rel_error,
@@ -122,6 +139,7 @@ def cmd_register(args: argparse.Namespace) -> int:
                    "total_s": time.perf_counter() - t_all},
     }
     if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         atomic_write_text(Path(args.json), to_json(doc))
     if not args.quiet:
         print(f"registered {scan.n_vertices} vertices in {res.iterations} iterations "
@@ -134,8 +152,15 @@ def cmd_register(args: argparse.Namespace) -> int:
 
 def _refuse_overwrite(out: Path, *inputs: str) -> None:
     for i in inputs:
-        if Path(i).exists() and out.resolve() == Path(i).resolve():
+        if Path(i).exists() and _same_file(out, Path(i)):
             raise InputError(f"refusing to overwrite the input file {i}: choose another output path")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return a.exists() and a.resolve() == b.resolve()
+    except OSError:  # a name too long ... is not an input
+        return False
 
 
 # ---------------------------------------------------------------------- inspect
@@ -157,59 +182,57 @@ def _settings_from(args: argparse.Namespace) -> InspectionSettings:
         seed=args.seed, align=not args.no_align, select=args.select, max_scan_triangles=args.max_scan_triangles,
         workers=args.workers, elastic_limit=args.elastic_limit, bounds=bounds, alignment=args.align,
         time_limit=args.time_limit, cad_chord_tol=args.cad_chord_tol, cad_side=args.cad_side,
+        cad_units=args.cad_units, scan_units=args.scan_units,
         **cli_requests(args.scale, args.scale_range, args.scale_step, args.probe, args.section),
     )
 
 
 def _read_zones(path: Path) -> list[dict]:
-    """User contour zones from a JSON file: a list of {"name", "polyline" | "arc_interval" | "vertex_ids"}."""
-    import json
+    """User contour zones from a JSON file (:func:`bofr_core.schema.read_zones`: a list of
+    ``{"name", "polyline" | "arc_interval" | "vertex_ids"}``, or ``{"zones": [...]}``)."""
+    from .schema import read_zones
 
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(f"--zones {path}: no such file") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(f"--zones {path}: not valid JSON ({exc})") from None
-    zones = doc.get("zones") if isinstance(doc, dict) else doc
-    if not isinstance(zones, list) or not all(isinstance(z, dict) and "name" in z for z in zones):
-        raise InputError(f"--zones {path}: expected a list of zones, each with a name and one of polyline "
-                         '(mm), arc_interval (mm) or vertex_ids, e.g. [{"name": "A", "polyline": [[0, 0, 0], [50, 0, 0]]}]')
-    return zones
+    return read_zones(path)
 
 
 def cmd_inspect(args: argparse.Namespace, cad: Optional[Path] = None, scan: Optional[Path] = None) -> int:
     from .pipeline import run_inspection
     from .session import write_outputs
+    from .staging import check_output_dir
 
     cad = Path(cad or args.cad)
     scan = Path(scan or args.scan)
+    for p in (cad, scan):
+        if p.exists() and _same_file(Path(args.output), p):
+            raise InputError(f"-o {args.output} is an input file: give a folder for the outputs")
+    outdir = check_output_dir(args.output)  # before any work: empty, a file, not writable ...
     settings = _settings_from(args)
     settings.validate()
-    outdir = Path(args.output)
-    for p in (cad, scan):
-        if outdir.exists() and p.exists() and outdir.resolve() == p.resolve():
-            raise InputError(f"-o {outdir} is an input file: give a directory for the outputs")
-    pr = ProgressPrinter(quiet=args.quiet)
-    insp = run_inspection(cad, scan, settings, progress=pr)
+    report = _report_module() if getattr(args, "report", False) else None  # a missing extra fails now too
+    cancel = getattr(args, "cancel", None)
+    pr = ProgressPrinter(quiet=args.quiet, cancel=cancel)
+    insp = run_inspection(cad, scan, settings, progress=pr, cancel=cancel)
     pr.done()
-    paths = write_outputs(insp, outdir, inputs=(cad, scan))
-    if getattr(args, "report", False):
-        # The renderer lives outside the core (it needs matplotlib, reportlab and
-        # pyvista's plotting, which the core must never import): load it by name.
-        import importlib
-
-        try:
-            report = importlib.import_module("bofr_report")
-        except ImportError as exc:
-            raise InputError(
-                f"--report cannot run ({exc}): install the report extra: pip install -e '.[report]'"
-            ) from None
-        paths.update(report.write_report(insp, outdir))
+    check(cancel)  # stopped: nothing is written
+    extra = None if report is None else (lambda d: report.write_report(insp, d))  # in the same unit
+    paths = write_outputs(insp, outdir, inputs=(cad, scan), extra=extra, cancel=cancel)
+    args.written = outdir
     if not args.quiet:
         print(summary(insp))
         print("wrote " + ", ".join(str(p) for p in paths.values()))
     return EXIT_OK
+
+
+def _report_module() -> Any:
+    """``bofr_report``: the renderer lives outside the core (it needs matplotlib,
+    reportlab and pyvista's plotting, which the core must never import), loaded by name."""
+    import importlib
+
+    try:
+        return importlib.import_module("bofr_report")
+    except ImportError as exc:
+        raise InputError(f"--report cannot run ({exc}): install the report extra: pip install -e '.[report]'") \
+            from None
 
 
 def summary(insp: Inspection) -> str:
@@ -244,14 +267,21 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def cmd_synth(args: argparse.Namespace) -> int:
     from .synthetic import ALL_CASES, conditions_from_options, make_case, write_case
+    from .schema import SEED, Spec, check_value
+    from .staging import check_output_dir
     from .synthetic.conditions import resolve_case
 
     if args.case not in ALL_CASES:
         raise InputError(f"unknown case {args.case!r}: choose one of {', '.join(ALL_CASES)}")
+    check_value(SEED, args.seed, "--seed")
+    if args.occlusions is not None:
+        check_value(Spec("int", 0, 1000), args.occlusions, "--occlusions")
+    out = check_output_dir(args.output, whole=False)
     cond = conditions_from_options(resolve_case(args.case)[1], args.clutter, args.occlusions,
                                    True if args.uneven else None, args.points)
     case = make_case(args.case, seed=args.seed, pose=args.pose, conditions=cond)
-    paths = write_case(case, Path(args.output))
+    check(getattr(args, "cancel", None))  # stopped: nothing is written
+    paths = write_case(case, out)
     if not args.quiet:
         print(f"case {case.name}: CAD {case.cad.n_vertices} vertices, SCAN {case.scan.n_vertices} vertices, "
               f"{len(case.defects)} known defects")
@@ -306,15 +336,26 @@ def _add_inspect_options(p: argparse.ArgumentParser) -> None:
                    help="STEP/IGES CAD: largest facet distance from the B-rep surface, mm (default 0.005)")
     p.add_argument("--cad-side", choices=list(SIDES), default=None,
                    help="STEP/IGES thin solid: the skin to inspect (default: the convex one, or +z when flat)")
+    _add_units_options(p)
     p.add_argument("--report", action="store_true", help="also write report.pdf, report.html and deviations.csv")
     p.add_argument("--quiet", action="store_true", help="no progress and no summary")
+
+
+def _add_units_options(p: argparse.ArgumentParser) -> None:
+    from .schema import UNITS
+
+    for who in ("cad", "scan"):
+        p.add_argument(f"--{who}-units", choices=list(UNITS), default="mm",
+                       help=f"the unit the {who.upper()} file is in, converted to mm when read (default mm)")
 
 
 def cmd_batch(args: argparse.Namespace) -> int:
     import importlib
 
     from .batch import run_batch
+    from .staging import check_output_dir
 
+    check_output_dir(args.output, whole=False)  # before any work
     dask_workers, args.workers = args.workers, 1  # each inspection searches in one process, in its Dask task
     pr = ProgressPrinter(quiet=args.quiet)
     batch = run_batch(args.cad, args.scans, args.output, _settings_from(args), scheduler=args.scheduler,
@@ -357,6 +398,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--noise", type=float, default=0.025, help="QoS threshold, mm (default 0.025)")
     r.add_argument("--no-align", action="store_true", help="skip the rigid pre-alignment")
     r.add_argument("--json", help="also write a JSON with transform, iterations, criteria and timings")
+    _add_units_options(r)
     r.add_argument("--quiet", action="store_true", help="no progress and no summary")
     r.set_defaults(func=cmd_register)
 
@@ -400,26 +442,41 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
-    """Entry point of the ``bofr`` console script."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """Entry point of the ``bofr`` console script (exit codes: the module docstring)."""
+    from .cli_signals import SignalGuard
+
+    # SIGINT/SIGTERM become a cancellation (bofr_core.cli_signals), blocked first of all: before an
+    # import starts a thread (NumPy's BLAS pool), which would inherit an unblocked mask.
+    with SignalGuard() as guard:
+        args = build_parser().parse_args(argv)
+        args.cancel, args.written = guard.token, None
+        if args.func is cmd_batch:  # its Dask processes are spawned, and would inherit the blocked signals
+            guard.release()
+            args.cancel = None
+        code, message = _run(args)
+    if guard.signum is not None:
+        done = f"; the outputs in {args.written} are complete" if args.written else ": nothing was written"
+        print(f"bofr: stopped by {guard.describe()}{done}", file=sys.stderr)
+        return guard.exit_code
+    if message:
+        print(message, file=sys.stderr)
+    return code
+
+
+def _run(args: argparse.Namespace) -> tuple[int, str]:
+    """Run the command: its exit code and the one line to print on stderr (or "")."""
     try:
-        return int(args.func(args))
+        return int(args.func(args)), ""
     except InputError as exc:
-        print(f"bofr: error: {exc}", file=sys.stderr)
-        return EXIT_INPUT
+        return EXIT_INPUT, f"bofr: error: {_one_line(exc)}"
     except (Cancelled, KeyboardInterrupt):
-        print("bofr: cancelled", file=sys.stderr)
-        return EXIT_CANCELLED
+        return EXIT_CANCELLED, "bofr: cancelled"
     except BofrError as exc:
-        print(f"bofr: failed: {exc}", file=sys.stderr)
-        return EXIT_FAILURE
+        return EXIT_FAILURE, f"bofr: failed: {_one_line(exc)}"
     except MemoryError:
-        print("bofr: failed: out of memory; try a smaller --max-scan-triangles", file=sys.stderr)
-        return EXIT_FAILURE
+        return EXIT_FAILURE, "bofr: failed: out of memory; try a smaller --max-scan-triangles"
     except OSError as exc:
-        print(f"bofr: failed: {exc.strerror or exc} ({exc.filename or ''})", file=sys.stderr)
-        return EXIT_FAILURE
+        return EXIT_FAILURE, f"bofr: failed: {exc.strerror or exc} ({exc.filename or ''})"
     except Exception as exc:  # a bug: say so in one line, keep the details for a report
         import traceback
 
@@ -429,8 +486,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             where = f"; details in {log}"
         except OSError:
             where = ""
-        print(f"bofr: internal error ({type(exc).__name__}: {exc}){where}. Please report it.", file=sys.stderr)
-        return EXIT_FAILURE
+        return EXIT_FAILURE, f"bofr: internal error ({type(exc).__name__}: {_one_line(exc)}){where}. Please report it."
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).splitlines())
 
 
 if __name__ == "__main__":  # pragma: no cover

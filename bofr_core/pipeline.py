@@ -105,6 +105,14 @@ class InspectionSettings:
         Vertices of the scan as read (input order) the user excluded by hand
         (the GUI's box selection): left out of the part like clutter, reason
         "excluded by the user" (:func:`bofr_core.isolate.select_part`).
+    cad_units, scan_units : str
+        The unit each mesh file is in, ``"mm"`` (default), ``"m"`` or ``"in"``
+        (``--cad-units``, ``--scan-units``): converted to millimetres when read
+        (:func:`bofr_core.units.convert`).
+
+    Every value is checked by the one settings schema (:mod:`bofr_core.schema`):
+    :meth:`validate` for settings made in code, the CLI or the GUI,
+    :meth:`from_dict` for settings read from a file.
     """
 
     method: str = DEFAULT_METHOD
@@ -131,39 +139,27 @@ class InspectionSettings:
     cad_chord_tol: float = 0.005
     cad_side: Optional[str] = None
     exclude_vertices: list[int] = field(default_factory=list)
+    cad_units: str = "mm"
+    scan_units: str = "mm"
 
     def __post_init__(self) -> None:
         if self.evals is None:
-            self.evals = METHODS[self.method].default_evals if self.method in METHODS else 50
+            m = METHODS.get(self.method) if isinstance(self.method, str) else None
+            self.evals = m.default_evals if m is not None else 50
 
-    def validate(self) -> None:
-        """Raise InputError naming the first unusable setting."""
+    def validate(self, where: str = "") -> None:
+        """Raise InputError naming the first unusable setting: the settings schema
+        (:func:`bofr_core.schema.check_settings`: types, ranges, sizes), then the
+        alignment, colour scale, probes and sections asked for. ``where`` names
+        their source in the messages (empty: the CLI flags)."""
+        from .schema import check_settings
+
+        checked = check_settings({k: getattr(self, k) for k in self.__dataclass_fields__}, where)
+        self.zones = checked["zones"]  # plain lists of numbers, as checked
         get_method(self.method)
-        if not (1 <= int(self.evals) <= 10_000):
-            raise InputError(f"--evals must be between 1 and 10000, got {self.evals}")
-        for name in ("tolerance", "noise"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise InputError(f"--{name} must be a positive number of millimetres, got {v}")
-        if not (np.isfinite(self.w) and 0.0 <= self.w < 1.0):
-            raise InputError(f"--w (CPD outlier weight) must be in [0, 1), got {self.w}")
-        if self.max_scan_triangles < 100:
-            raise InputError(f"--max-scan-triangles must be at least 100, got {self.max_scan_triangles}")
-        if self.time_limit is not None and not (np.isfinite(self.time_limit) and self.time_limit > 0):
-            raise InputError(f"--time-limit must be a positive number of seconds, got {self.time_limit}")
-        if self.workers < 1:
-            raise InputError(f"--workers must be at least 1, got {self.workers}")
-        if any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) or i < 0 for i in self.exclude_vertices):
-            raise InputError("exclude_vertices must be vertex indices of the scan (integers >= 0): clear the "
-                             "exclusion and select again")
-        if not (0 < self.alpha < 0.5):
-            raise InputError(f"alpha (ESD significance) must be in (0, 0.5), got {self.alpha}")
-        if self.yield_strength_mpa <= 0 or self.youngs_modulus_mpa <= 0:
-            raise InputError("yield strength and Young's modulus must be positive (MPa)")
-        for z in self.zones:
-            if not isinstance(z, dict) or not isinstance(z.get("name"), str):
-                raise InputError(f"contour zone {z!r}: each zone needs a name and one of polyline, "
-                                 "arc_interval or vertex_ids")
+        if self.select is not None and self.select >= int(self.evals):
+            raise InputError(f"--select {self.select}: there are only {self.evals} evaluations, 0 to "
+                             f"{int(self.evals) - 1}")
         from .align import parse_alignment
         from .measure.annotations import requests
 
@@ -177,12 +173,12 @@ class InspectionSettings:
         return d
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "InspectionSettings":
-        """Inverse of :meth:`to_dict` (unknown keys ignored)."""
-        known = {k: v for k, v in d.items() if k in cls.__dataclass_fields__}
-        if "bounds" in known:
-            known["bounds"] = {k: tuple(v) for k, v in known["bounds"].items()}
-        return cls(**known)
+    def from_dict(cls, d: dict[str, Any], where: str = "settings") -> "InspectionSettings":
+        """Inverse of :meth:`to_dict` (unknown keys ignored), every value checked by
+        the settings schema first (InputError naming ``where`` and the key)."""
+        from .schema import check_settings
+
+        return cls(**check_settings(d, where))
 
 
 @dataclass(frozen=True)
@@ -344,6 +340,33 @@ def load_mesh(path: Path | str, *, cad_chord_tol: Optional[float] = None,
     return mesh, info
 
 
+def in_millimetres(mesh: Mesh, info: InputInfo, unit: str, flag: str = "--units") -> tuple[Mesh, InputInfo]:
+    """A mesh read from a file in ``unit`` (``"mm"``, ``"m"``, ``"in"``), in millimetres.
+
+    The conversion is recorded in ``info.validation["units"]`` and replaces
+    the reader's "is the file in metres?" warning (a size outside the usual
+    range after it gets its own warning). A STEP/IGES CAD declares its unit
+    and is already in mm: converting it again is refused.
+    """
+    if unit == "mm":
+        return mesh, info
+    from .io import MAX_SIZE_MM, MIN_SIZE_MM
+    from .units import UNITS, convert
+
+    if info.features is not None:
+        raise InputError(f"{flag} {unit}: {info.name} is a STEP/IGES file, converted to millimetres from the unit it "
+                         f"declares; leave out {flag}")
+    out = convert(mesh, unit)
+    v = dict(info.validation)
+    warnings = [w for w in v.get("warnings", []) if "is the file in " not in w]
+    if not MIN_SIZE_MM <= out.size <= MAX_SIZE_MM:
+        warnings.append(f"converted from {unit}, the part is {out.size:.4g} mm across: check {flag}")
+    v.update(warnings=warnings, units=f"{unit}, converted to mm (x {UNITS[unit]:g})")
+    if v.get("bbox_diagonal_mm") is not None:
+        v["bbox_diagonal_mm"] = float(out.size)
+    return out, dataclasses.replace(info, validation=v)
+
+
 def make_registrar(settings: InspectionSettings) -> Registrar:
     """The registrar of ``settings.method``, with bounds overridden as asked."""
     return _make_registrar(settings.method, w=settings.w, bounds=settings.bounds)
@@ -406,12 +429,17 @@ def run_inspection(
     t_all = time.perf_counter()
 
     t0 = time.perf_counter()
+    if Path(cad_path).resolve() == Path(scan_path).resolve():
+        raise InputError(f"the CAD and the scan are the same file ({cad_path}): give the scan of the part as SCAN")
     emit(progress, Progress("read", 0, 2, "reading the CAD"))
     cad, cad_info = load_mesh(cad_path, cad_chord_tol=s.cad_chord_tol, cad_side=s.cad_side)
     emit(progress, Progress("read", 1, 2, "reading the scan"))
     scan, scan_info = load_scan(scan_path)  # a mesh, or a point cloud meshed (bofr_core.pointcloud)
-    if Path(cad_path).resolve() == Path(scan_path).resolve():
-        raise InputError(f"the CAD and the scan are the same file ({cad_path}): give the scan of the part as SCAN")
+    cad, cad_info = in_millimetres(cad, cad_info, s.cad_units, "--cad-units")
+    scan, scan_info = in_millimetres(scan, scan_info, s.scan_units, "--scan-units")
+    from .units import check_units
+
+    check_units(cad, scan, cad_info.name, scan_info.name)  # other units, or not the same part: refused now
     timing["read_s"] = time.perf_counter() - t0
     return inspect_meshes(cad, scan, s, cad_info=cad_info, scan_info=scan_info, progress=progress,
                           cancel=cancel, timing=timing, t_start=t_all)

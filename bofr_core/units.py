@@ -51,6 +51,9 @@ class UnitsMismatch(InputError):
         super().__init__(message)
         self.cad_unit, self.scan_unit, self.ratio = cad_unit, scan_unit, ratio
 
+    def __reduce__(self) -> tuple:  # picklable with its units: the GUI runs inspections in a child process
+        return (type(self), (str(self), self.cad_unit, self.scan_unit, self.ratio))
+
 
 def convert(mesh: Mesh, unit: str) -> Mesh:
     """``mesh`` with coordinates given in ``unit``, converted to millimetres.

@@ -63,7 +63,8 @@ def write_report(
     timings: Optional[dict[str, float]] = None,
     annotations: Optional[Annotations] = None,
 ) -> dict[str, Path]:
-    """Write ``report.pdf``, ``report.html`` and ``deviations.csv`` atomically.
+    """Write ``report.pdf``, ``report.html`` and ``deviations.csv`` as one unit
+    (:func:`bofr_core.staging.staged_folder`; the folder's other files are kept).
 
     Parameters
     ----------
@@ -97,6 +98,7 @@ def write_report(
     """
     from bofr_core.files import atomic_write_bytes, atomic_write_text
     from bofr_core.measure.annotations import resolve
+    from bofr_core.staging import check_output_dir, staged_folder
 
     from .deviations import deviations_csv
     from .html import build_html
@@ -114,6 +116,7 @@ def write_report(
     for p in paths.values():
         if p.resolve() in protected:
             raise InputError(f"refusing to overwrite the input file {p}: choose another output directory")
+    check_output_dir(out)  # before the rendering: a folder that cannot be written fails now
 
     t0 = time.perf_counter()
     ann = annotations if annotations is not None else resolve(inspection)
@@ -131,10 +134,12 @@ def write_report(
     tm["csv_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(paths["deviations_csv"], csv)
-    atomic_write_text(paths["report_html"], html)
-    atomic_write_bytes(paths["report_pdf"], pdf)
+    # The three files are one unit, with the results when called inside their write (``bofr inspect
+    # --report``: bofr_core.session.write_outputs), otherwise swapped in beside the folder's other files.
+    with staged_folder(out, owns=REPORT_FILES.values(), inputs=protected) as d:
+        atomic_write_text(d / REPORT_FILES["deviations_csv"], csv)
+        atomic_write_text(d / REPORT_FILES["report_html"], html)
+        atomic_write_bytes(d / REPORT_FILES["report_pdf"], pdf)
     tm["write_s"] = time.perf_counter() - t0
     tm["total_s"] = time.perf_counter() - t_all
     if timings is not None:

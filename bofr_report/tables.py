@@ -467,6 +467,10 @@ def settings_table(insp: Inspection, extra_rows: Sequence[list[str]] = ()) -> Ta
     ]
     if s.method in METHODS and METHODS[s.method].uses_outlier_weight:
         rows.insert(2, ["CPD outlier weight w", f"{s.w:g}"])
+    if getattr(s, "time_limit", None):
+        rows.append(["Search time limit (s)", f"{s.time_limit:g}"])
+    if getattr(s, "exclude_vertices", None):
+        rows.append(["Scan vertices excluded by hand", str(len(s.exclude_vertices))])
     if s.select is not None:
         rows.append(["Member chosen by the user", f"evaluation {s.select}"])
     for k, (lo, hi) in sorted(s.bounds.items()):
@@ -501,6 +505,7 @@ def registration_table(insp: Inspection) -> Table:
          f"vertices farther than the noise ({float(insp.settings.noise):.3f} mm) from the CAD"],
         ["Max vertex strain", fmt_strain(ev.max_vertex_strain), "on the registration mesh"],
         ["Iterations", str(int(ev.iterations)), "of the selected registration"],
+        convergence_row(sr, ev),
         ["Registration runtime (s)", f"{float(ev.seconds):.2f}", "selected member, incl. its criteria"],
         ["Evaluations / Pareto front", f"{len(sr.evaluations)} / {len(sr.pareto)}",
          ("search cancelled; " if sr.cancelled else "") + (f"NOMAD: {sr.stop_reason}" if sr.stop_reason else "")],
@@ -524,6 +529,23 @@ def registration_table(insp: Inspection) -> Table:
     else:
         rows.append(["Rigid pre-alignment", "none", "the scan was used in its own frame"])
     return Table("registration", "Registration", ["Quantity", "Value", "Note"], rows, widths=[1.5, 1.5, 3.4])
+
+
+def convergence_row(sr, ev) -> list[str]:
+    """The registration table's plain answer for the search ``sr`` and its selected evaluation ``ev``:
+    did the registrations converge, did the time guard stop any."""
+    ok = [e for e in sr.evaluations if e.ok]
+    known = [e for e in ok if getattr(e, "converged", None) is not None]
+    capped = sum(1 for e in known if e.converged is False)
+    guard = getattr(sr, "time_guard", None) or {}
+    sel = {True: "yes", False: "NO: stopped at its iteration cap", None: "not recorded"}[getattr(ev, "converged", None)]
+    note = [f"{capped} of {len(ok)} registrations did not converge" if capped
+            else "every registration converged" if known else "not recorded by this registrar"]
+    if guard.get("timed_out"):
+        note.append(f"{len(guard['timed_out'])} stopped by the time guard")
+    if guard.get("search_time_up"):
+        note.append(f"search stopped at its time limit ({fmt_g(guard.get('search_limit_s'))} s)")
+    return ["Converged", sel, "; ".join(note)]
 
 
 def evaluations_table(insp: Inspection) -> Table:

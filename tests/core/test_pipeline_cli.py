@@ -1,12 +1,18 @@
-"""The CLI and the pipeline end to end, on the bundled demo case (small budgets)."""
+"""The CLI and the pipeline end to end, on the bundled demo case (small budgets); the user
+mistakes of issue 15 (exit 2, one line, before any work) and the units of the inputs."""
 import json
+import os
 import shutil
+import subprocess
+import sys
+import time
 
 import numpy as np
 import pytest
 
 from bofr_core.cli import main
 from bofr_core.data import demo_case
+from bofr_core.errors import InputError
 from bofr_core.io import read_mesh
 from bofr_core.pipeline import InspectionSettings, run_inspection
 from bofr_core.session import load_inspection
@@ -174,3 +180,114 @@ def test_cpd_evaluation_does_not_depend_on_earlier_ones():
     # nor on how many threads the search gave it (lone jobs get both cores)
     threaded = registrar().register({"lam": 3.0, "beta": 1.0}, threads=2)
     np.testing.assert_array_equal(threaded.vertices, fresh.vertices)
+
+
+# ------------------------------------------------------------------ issue 15: user mistakes are exit 2, one line
+DEEP = "[" * 100_000 + "]" * 100_000
+
+
+@pytest.mark.parametrize("case, argv, needle", [
+    ("zones vertex_ids 'abc'", ["--zones", {"name": "A", "vertex_ids": "abc"}], "vertex_ids must be a list"),
+    ("zones vertex_ids 12", ["--zones", {"name": "A", "vertex_ids": 12}], "vertex_ids must be a list"),
+    ("zones vertex_ids [null]", ["--zones", {"name": "A", "vertex_ids": [None]}], "vertex_ids must be a non-empty"),
+    ("zones arc_interval [1]", ["--zones", {"name": "A", "arc_interval": [1]}], "arc_interval must be two numbers"),
+    ("zones ragged polyline", ["--zones", {"name": "A", "polyline": [[0, 0, 0], [1, 2]]}], "point 1 must be 3"),
+    ("zones 100,000-deep", ["--zones", DEEP], "nested too deeply"),
+    ("-o under /proc", ["-o", "/proc/bofr-out"], "-o /proc/bofr-out: cannot write there"),
+    ("-o parent is a file", ["-o", "FILE/out"], "is a file, so nothing can be made inside it"),
+    ("-o 300-character name", ["-o", "x" * 300], "at most 255"),
+    ("-o ''", ["-o", ""], "-o is empty"),
+    ("-o is an input", ["-o", str(SCAN)], "is an input file"),
+    ("--evals 0", ["--evals", "0"], "--evals must be an integer in [1, 10000]"),
+    ("--cad-units m on a STEP", ["--cad-units", "m", "--cad-chord-tol", "-1"], "--cad-chord-tol must be"),
+])
+def test_inspect_mistakes_exit_2_with_one_line_before_any_work(tmp_path, monkeypatch, capsys, case, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("x")
+    args = []
+    for a in argv:
+        if not isinstance(a, str) or a == DEEP:
+            (tmp_path / "zones.json").write_text(a if isinstance(a, str) else json.dumps([a]))
+            a = "zones.json"
+        args.append(a)
+    if "-o" not in args:
+        args += ["-o", "out"]
+    t0 = time.perf_counter()
+    assert main(["inspect", str(CAD), str(SCAN), *args, "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("bofr: error:") and needle in err, err
+    assert "Please report" not in err and time.perf_counter() - t0 < 5  # refused before the search
+    assert sorted(os.listdir(tmp_path)) == sorted(["FILE"] + ["zones.json"] * ("zones.json" in args))
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["synth", "A1", "-o", "d", "--seed", "-1"], "--seed must be an integer in [0, 2147483647], got -1"),
+    (["synth", "A1", "-o", "FILE"], "-o FILE: exists and is a file"),
+    (["register", str(CAD), str(SCAN), "-o", "r.ply", "--max-iter", "0"], "--max-iter must be an integer in [1,"),
+    (["register", str(CAD), str(SCAN), "-o", "r.ply", "--lam", "-2"], "--lam must be a number"),
+    (["register", str(CAD), str(SCAN), "-o", "FILE/r.ply"], "is a file, so nothing can be made inside it"),
+])
+def test_synth_and_register_mistakes_exit_2(tmp_path, monkeypatch, capsys, argv, needle):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "FILE").write_text("x")
+    assert main(argv + ["--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("bofr: error:") and needle in err, err
+    assert os.listdir(tmp_path) == ["FILE"]
+
+
+def test_only_a_bug_asks_to_be_reported(tmp_path, monkeypatch, capsys):
+    import bofr_core.pipeline as pipeline
+
+    monkeypatch.setattr(pipeline, "run_inspection", lambda *a, **k: [][1])
+    monkeypatch.setattr("pathlib.Path.home", lambda: tmp_path)
+    assert main(["inspect", str(CAD), str(SCAN), "-o", str(tmp_path / "o"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("bofr: internal error (IndexError") and "Please report it" in err and err.count("\n") == 1
+
+
+# ------------------------------------------------------------------ issue 15: units
+@pytest.fixture(scope="module")
+def metres_cad(tmp_path_factory):
+    from bofr_core.io import write_mesh
+
+    cad, _ = read_mesh(CAD)
+    p = tmp_path_factory.mktemp("units") / "cad_m.ply"
+    write_mesh(p, cad.copy(vertices=cad.vertices / 1000.0))
+    return p
+
+
+def test_a_metres_cad_is_named_as_such_in_under_2_s(metres_cad, tmp_path):
+    t0 = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "bofr_core", "inspect", str(metres_cad), str(SCAN), "-o",
+                        str(tmp_path / "o"), "--quiet"], capture_output=True, text=True, timeout=60)
+    wall = time.perf_counter() - t0
+    assert r.returncode == 2 and r.stderr.count("\n") == 1, r.stderr
+    assert "cad_m.ply is in metres" in r.stderr and "--cad-units m" in r.stderr
+    assert wall < 2.0, f"{wall:.2f} s"
+    assert not (tmp_path / "o").exists()
+
+
+def test_cad_units_converts_and_drops_the_read_time_warning(metres_cad):
+    from bofr_core.units import UnitsMismatch
+
+    with pytest.raises(UnitsMismatch) as err:
+        run_inspection(metres_cad, SCAN, InspectionSettings(evals=1, workers=1))
+    assert (err.value.cad_unit, err.value.scan_unit) == ("m", "mm")
+    insp = run_inspection(metres_cad, SCAN, InspectionSettings(evals=1, workers=1, cad_units="m"))
+    v = insp.cad_info.validation
+    assert not any("is the file in" in w for w in v["warnings"]) and v["units"].startswith("m, converted")
+    assert 590 < insp.cad.size < 600 and 590 < v["bbox_diagonal_mm"] < 600
+    cad, _ = read_mesh(CAD)
+    np.testing.assert_allclose(insp.cad.vertices, cad.vertices, rtol=1e-12, atol=1e-9)
+    with pytest.raises(InputError, match="--scan-units must be one of mm, m, in"):
+        run_inspection(metres_cad, SCAN, InspectionSettings(scan_units="cm"))
+
+
+def test_register_takes_the_units_too(metres_cad, tmp_path, capsys):
+    out = tmp_path / "r.ply"
+    assert main(["register", str(metres_cad), str(SCAN), "-o", str(out), "--max-iter", "2", "--quiet"]) == 2
+    assert "--cad-units m" in capsys.readouterr().err and not out.exists()
+    assert main(["register", str(metres_cad), str(SCAN), "-o", str(out), "--max-iter", "2", "--cad-units", "m",
+                 "--quiet"]) == 0
+    assert read_mesh(out)[0].n_vertices == read_mesh(SCAN)[0].n_vertices
