@@ -103,6 +103,24 @@ def dispose() -> None:
     gc.collect()
 
 
+def scripted_settings(win, args: argparse.Namespace):
+    """The settings of the scripted run: the window's, with ``--evals`` and ``--method`` (shown in
+    the settings panel), the CLI's ``--scale``, ``--probe`` and ``--section``, and the vertices
+    excluded by hand."""
+    from dataclasses import replace
+
+    from bofr_core.measure.annotations import cli_requests
+
+    s = win.settings_panel.settings()
+    if args.evals:
+        s.evals = args.evals
+    if args.method:
+        s.method = args.method
+    win.settings_panel.set_settings(s)  # show what runs
+    extra = cli_requests(args.scale, None, None, args.probe, args.section)
+    return win.exclusion.apply_to(replace(win.settings_panel.settings(), **extra))
+
+
 def _script(app, win, args: argparse.Namespace, ended: dict[str, str]) -> None:
     """Run once both inputs are in, then screenshot and quit as asked; the run's
     final status goes into ``ended["status"]``."""
@@ -115,21 +133,8 @@ def _script(app, win, args: argparse.Namespace, ended: dict[str, str]) -> None:
         if started["run"] or not c.can_run():
             return
         started["run"] = True
-        s = win.settings_panel.settings()
-        if args.evals:
-            s.evals = args.evals
-        if args.method:
-            s.method = args.method
-        win.settings_panel.set_settings(s)  # show what runs
-        if args.scale or args.probe or args.section:
-            from dataclasses import replace
-
-            from bofr_core.measure.annotations import cli_requests
-
-            extra = cli_requests(args.scale, None, None, args.probe, args.section)
-            win.controller.start_run(win.exclusion.apply_to(replace(win.settings_panel.settings(), **extra)))
-            return
-        win.run()
+        win.settings_panel.save(win.store)
+        c.start_run(scripted_settings(win, args))
 
     def finish(status: str) -> None:
         ended["status"] = status

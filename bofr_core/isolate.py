@@ -9,7 +9,8 @@ lying as a second layer over the part's footprint, outside the CAD's
 outline, far from it or tiny is not the part), then vertices joined to the
 part but beyond the CAD's outline are cut away. The result, an
 :class:`Isolation`, says which input vertices were left out and why; the
-inspection runs on the part alone (docs/isolate.md).
+inspection runs on the part alone (docs/isolate.md). Vertices the user
+excluded by hand (the GUI's box, ``exclude_vertices``) are left out first.
 """
 from __future__ import annotations
 

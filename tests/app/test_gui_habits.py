@@ -104,30 +104,22 @@ def test_modes_from_the_keyboard_and_the_hint_line(shown, qtbot):
     assert sc.pick_mode == "probe"
 
 
-def test_the_readme_screenshot_command_shows_the_inspector_tools(qtbot, tmp_path, monkeypatch):
-    """``bofr-gui --demo --run --scale surface --probe ... --section ... --screenshot x.png --quit``
-    (how docs/screenshot.png is made; remembered settings: a quick run)."""
-    from PySide6.QtCore import QSettings
 
-    import app.main as app_main
-    from app.controller import SessionController
-    from app.settings_panel import SettingsPanel
-    from guitools import fast_settings
+def test_the_readme_screenshot_command_shows_the_inspector_tools(window, qtbot, demo_paths):
+    """``bofr-gui --demo --run --scale surface --probe ... --section ...`` (how docs/screenshot.png is
+    made): the scripted run takes the CLI's requests and the window shows them."""
+    from app.main import build_parser, scripted_settings
+    from guitools import LONG, fast_settings, open_inputs
 
-    store = QSettings()  # the per-test scope: main() adds only its organisation name
-    monkeypatch.setattr(app_main, "ORGANIZATION", "BOFR-tests")
-    monkeypatch.setattr(app_main, "APPLICATION", "bofr-gui-tests")
-    p = SettingsPanel()
-    qtbot.addWidget(p)
-    p.set_settings(fast_settings(evals=3))
-    p.save(store)
-    store.sync()
-    runs, start = [], SessionController.start_run
-    monkeypatch.setattr(SessionController, "start_run", lambda self, s: runs.append(s) or start(self, s))
-    png = tmp_path / "window.png"
-    assert app_main.main(["--demo", "--run", "--scale", "surface", "--probe", "P1=150,90,0", "--section", "x=240",
-                          "--screenshot", str(png), "--quit"]) == 0
-    assert png.stat().st_size > 20_000
-    (s,) = runs
-    assert s.evals == 3 and s.colour_scale["preset"] == "surface"
-    assert [x["name"] for x in s.probes] == ["P1"] and s.sections[0]["axis"] == "x"
+    args = build_parser().parse_args(["--demo", "--run", "--evals", "3", "--scale", "surface",
+                                      "--probe", "P1=150,90,0", "--section", "x=240"])
+    window.settings_panel.set_settings(fast_settings())
+    s = scripted_settings(window, args)
+    assert s.evals == 3 and window.settings_panel.evals.value() == 3  # shown as it runs
+    assert s.colour_scale["preset"] == "surface" and [x["name"] for x in s.probes] == ["P1"]
+    open_inputs(qtbot, window, *demo_paths)
+    c = window.controller
+    assert c.start_run(s)
+    qtbot.waitUntil(lambda: c.inspection is not None and not c.busy, timeout=LONG)
+    assert window.scale_editor.preset.currentData() == "surface" and window.annotations.scale.preset == "surface"
+    assert window.callouts.table.rowCount() == 1 and window.sections.list.count() == 1
