@@ -116,3 +116,15 @@ def _describe(w) -> str:
         return f"{type(w).__name__}({w.objectName() or w.windowTitle()!r})"
     except RuntimeError:  # deleted meanwhile
         return type(w).__name__
+
+
+def drop(widget, paths) -> None:
+    """Drop local files on ``widget`` as a file manager would."""
+    from PySide6.QtCore import QMimeData, QPointF, Qt, QUrl
+    from PySide6.QtGui import QDropEvent
+
+    md = QMimeData()
+    md.setUrls([QUrl.fromLocalFile(str(p)) for p in paths])
+    ev = QDropEvent(QPointF(10, 10), Qt.DropAction.CopyAction, md, Qt.MouseButton.NoButton,
+                    Qt.KeyboardModifier.NoModifier)
+    widget.dropEvent(ev)

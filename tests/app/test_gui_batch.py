@@ -8,23 +8,14 @@ from __future__ import annotations
 import shutil
 
 import pytest
-from PySide6.QtCore import QMimeData, QPointF, Qt, QUrl
-from PySide6.QtGui import QDropEvent
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QFileDialog
 
 from app.batch_view import VERDICT_COLORS
 from bofr_core import session
 from bofr_core.batch import BatchResult, PartResult, PartSpec, write_summary
 from bofr_core.batch.summary import part_result
-from guitools import wait_idle
-
-
-def drop(widget, paths):
-    md = QMimeData()
-    md.setUrls([QUrl.fromLocalFile(str(p)) for p in paths])
-    ev = QDropEvent(QPointF(10, 10), Qt.DropAction.CopyAction, md, Qt.MouseButton.NoButton,
-                    Qt.KeyboardModifier.NoModifier)
-    widget.dropEvent(ev)
+from guitools import drop, wait_idle
 
 
 @pytest.fixture

@@ -7,14 +7,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QMimeData, QPointF, Qt, QUrl
-from PySide6.QtGui import QDropEvent
 from PySide6.QtWidgets import QMessageBox
 
 from app.main_window import MainWindow
 from bofr_core import pipeline
 from bofr_core.io import read_mesh
-from guitools import LONG, fast_settings, wait_idle
+from guitools import LONG, drop, fast_settings, wait_idle
 
 
 @pytest.fixture
@@ -22,14 +20,6 @@ def boxes(monkeypatch):
     shown = []
     monkeypatch.setattr(QMessageBox, "critical", lambda parent, title, text, *a, **k: shown.append((title, text)))
     return shown
-
-
-def drop(widget, paths):
-    md = QMimeData()
-    md.setUrls([QUrl.fromLocalFile(str(p)) for p in paths])
-    ev = QDropEvent(QPointF(10, 10), Qt.DropAction.CopyAction, md, Qt.MouseButton.NoButton,
-                    Qt.KeyboardModifier.NoModifier)
-    widget.dropEvent(ev)
 
 
 def test_help_open_demo_case(window, qtbot):
