@@ -26,6 +26,20 @@ def dropped_paths(event: QDropEvent | QDragEnterEvent) -> list[Path]:
     return [Path(u.toLocalFile()) for u in md.urls() if u.isLocalFile() and u.toLocalFile()]
 
 
+def _stack(owner: QWidget, margins: tuple[int, int, int, int], wide: QWidget, narrow: QWidget,
+           *below: QWidget) -> QVBoxLayout:
+    """``owner``'s layout: ``wide`` (stretched) beside ``narrow`` on top, then ``below``, one under another."""
+    top = QHBoxLayout()
+    top.addWidget(wide, 1)
+    top.addWidget(narrow)
+    lay = QVBoxLayout(owner)
+    lay.setContentsMargins(*margins)
+    lay.addLayout(top)
+    for w in below:
+        lay.addWidget(w)
+    return lay
+
+
 def fmt_duration(seconds: Optional[float]) -> str:
     """``'1 min 05 s'``, ``'12.3 s'`` or ``'-'``."""
     if seconds is None or seconds != seconds:
@@ -58,18 +72,10 @@ class InputBox(QGroupBox):
         self.open_button.setToolTip(f"Open the {title}: {kinds} (STL, OFF, PLY, OBJ, VTK, VTP; millimetres); "
                                     "or drop the file here")
         self.open_button.clicked.connect(lambda: self.openRequested.emit(self.role))
-        top = QHBoxLayout()
-        top.addWidget(self.name, 1)
-        top.addWidget(self.open_button)
-        lay = QVBoxLayout(self)
-        lay.setContentsMargins(6, 4, 6, 4)
-        lay.addLayout(top)
-        lay.addWidget(self.stats)
-        lay.addWidget(self.warnings)
         self.units = QLabel("")  # shown once the file is read in other units than mm
         self.units.setVisible(False)
         self.unit, self._warns = "mm", []
-        lay.addWidget(self.units)
+        _stack(self, (6, 4, 6, 4), self.name, self.open_button, self.stats, self.warnings, self.units)
 
     def show_units(self, unit: str) -> None:
         """Say that the file is read in ``unit`` (``"mm"``: nothing to say); the reader's
@@ -150,14 +156,7 @@ class RunPanel(QWidget):
         self.bar.setFormat("idle")
         self.detail = QLabel("")
         self.detail.setWordWrap(True)
-        row = QHBoxLayout()
-        row.addWidget(self.run_button, 1)
-        row.addWidget(self.cancel_button)
-        lay = QVBoxLayout(self)
-        lay.setContentsMargins(4, 4, 4, 4)
-        lay.addLayout(row)
-        lay.addWidget(self.bar)
-        lay.addWidget(self.detail)
+        _stack(self, (4, 4, 4, 4), self.run_button, self.cancel_button, self.bar, self.detail)
 
     def started(self, total: int, method: str) -> None:
         self.bar.setRange(0, max(1, int(total)))

@@ -57,7 +57,9 @@ from bofr_core.criteria import evaluate  # noqa: E402
 from bofr_core.measure import identify_defects  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
-from bofr_core.synthetic import CASES, make_case, write_case  # noqa: E402
+from bofr_core.synthetic import CASES  # noqa: E402
+
+from _common import case_files, defect_lines, score_line  # noqa: E402
 
 PAIRS = {"R2": "R1", "R3": "R1", "R4": "R1", "R5": "R1"}  # case -> the same part scanned cleanly, as a mesh
 
@@ -164,9 +166,7 @@ def run(cases: list[str], methods: list[str], evals: int, workers: int) -> list[
     registered: dict[tuple[str, str], np.ndarray] = {}  # (case, method) -> registered vertices, NaN where left out
     with tempfile.TemporaryDirectory() as tmp:
         for name in cases:
-            case = make_case(name, seed=0)
-            paths = write_case(case, Path(tmp) / name)
-            zones = json.loads(paths["zones"].read_text())["zones"]
+            case, paths, zones = case_files(name, Path(tmp))
             for method in methods:
                 t0 = time.perf_counter()
                 if method == "rigid":
@@ -198,9 +198,7 @@ def run(cases: list[str], methods: list[str], evals: int, workers: int) -> list[
                                             next(r for r in out if r["case"] == base and r["method"] == method),
                                             registered[(base, method)])
                 out.append(row)
-                print(f"{name:3s} {method:6s} {seconds:6.1f} s  holes/contours worst {s['worst_hole_contour_um']:7.1f} um"
-                      f"  zero {s['worst_zero_um']:6.1f}  dent {s['worst_dent_um']:6.1f}  SAE {s['sae_um']:6.1f}"
-                      f"  fit p95 {s['fit_p95_um']:6.1f} um", flush=True)
+                print(f"{name:3s} {method:6s} {seconds:6.1f} s  {score_line(s)}", flush=True)
     return out
 
 
@@ -235,19 +233,7 @@ def table(rows: list[dict]) -> str:
             f"{PAPER_BOFR2_WORST_UM.get(r['case'], '-')} | {r['seconds']:.1f} | {ok} |"
         )
     lines += ["", "Per defect, known amplitude (KDA) and estimated amplitude (EDA), um:", ""]
-    methods = list(dict.fromkeys(r["method"] for r in rows))
-    lines.append("| case | defect | KDA | " + " | ".join(f"{m} EDA (err)" for m in methods) + " |")
-    lines.append("|---|---|---|" + "---|" * len(methods))
-    for case in dict.fromkeys(r["case"] for r in rows):
-        per = {r["method"]: {d["id"]: d for d in r["defects"]} for r in rows if r["case"] == case}
-        ids = list(next(iter(per.values())).keys())
-        for i in ids:
-            k = next(iter(per.values()))[i]["kda_mm"]
-            cells = []
-            for m in methods:
-                d = per.get(m, {}).get(i)
-                cells.append("-" if d is None else f"{1000 * d['eda_mm']:.0f} ({d['error_um']:.0f})")
-            lines.append(f"| {case} | {i} | {1000 * k:.0f} | " + " | ".join(cells) + " |")
+    lines += defect_lines(rows, "method", lambda m: f"{m} EDA (err)")
     real = [r for r in rows if r.get("conditions") or r["case"] in PAIRS]
     if real:
         lines += ["", "The part, not the clutter (vertices; versus: the same part's clean mesh scan, um):", "",

@@ -42,13 +42,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from _common import case_files, defect_lines, score_line  # noqa: E402
 from accuracy import TOL, score, targets_met  # noqa: E402
 
 from bofr_core.files import jsonable  # noqa: E402
 from bofr_core.measure import identify_defects  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
-from bofr_core.synthetic import make_case, write_case  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 
@@ -64,9 +64,7 @@ def run(cases: list[str], alignments: list[str], workers: int) -> list[dict]:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in cases:
-            case = make_case(name, seed=0)
-            paths = write_case(case, Path(tmp) / name)
-            zones = json.loads(paths["zones"].read_text())["zones"]
+            case, paths, zones = case_files(name, Path(tmp))
             for spec in alignments:
                 t0 = time.perf_counter()
                 settings = InspectionSettings(tolerance=TOL, workers=workers, zones=zones, alignment=spec)
@@ -79,9 +77,7 @@ def run(cases: list[str], alignments: list[str], workers: int) -> list[dict]:
                 for stage, s in (("registered", score(case, insp.defects, insp.criteria.reg_to_cad)),
                                  ("rigid", rigid_scores(case, insp, zones))):
                     rows.append({**info, "stage": stage, **s, "targets": targets_met(s)})
-                    print(f"{name:3s} {spec:28s} {stage:10s} holes/contours {s['worst_hole_contour_um']:7.1f} um"
-                          f"  zero {s['worst_zero_um']:6.1f}  dent {s['worst_dent_um']:6.1f}  SAE {s['sae_um']:6.1f}"
-                          f"  fit p95 {s['fit_p95_um']:6.1f} um  ({seconds:.1f} s)", flush=True)
+                    print(f"{name:3s} {spec:28s} {stage:10s} {score_line(s)}  ({seconds:.1f} s)", flush=True)
     return rows
 
 
@@ -102,16 +98,7 @@ def table(rows: list[dict]) -> str:
             f"{dat} | {moved} | {'yes' if all(r['targets'].values()) else 'no'} |")
     lines += ["", "nan: a feature the scorer could not measure on the unregistered scan (a hole not matched "
               "within its radius).", "", "Per defect after registration, estimated amplitude (error), um:", ""]
-    specs = list(dict.fromkeys(r["alignment"] for r in rows))
-    lines.append("| case | defect | KDA | " + " | ".join(specs) + " |")
-    lines.append("|---|---|---|" + "---|" * len(specs))
-    for case in dict.fromkeys(r["case"] for r in rows):
-        per = {r["alignment"]: {d["id"]: d for d in r["defects"]} for r in rows
-               if r["case"] == case and r["stage"] == "registered"}
-        first = next(iter(per.values()))
-        for i, d0 in first.items():
-            cells = [f"{1000 * per[s][i]['eda_mm']:.0f} ({per[s][i]['error_um']:.0f})" for s in specs]
-            lines.append(f"| {case} | {i} | {1000 * d0['kda_mm']:.0f} | " + " | ".join(cells) + " |")
+    lines += defect_lines([r for r in rows if r["stage"] == "registered"], "alignment")
     return "\n".join(lines) + "\n"
 
 

@@ -117,6 +117,7 @@ def _head_tree(tmp: Path) -> Path:
 
 
 def main() -> None:
+    from _common import child_or_args
     from profile_default import build_case, cpu_model
 
     ap = argparse.ArgumentParser(description="whole-inspection wall time, breakdown and A/B variants")
@@ -126,14 +127,8 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--repeat", type=int, default=1, help="runs per variant; the figure is their median")
     ap.add_argument("--variants", default="current")
-    ap.add_argument("--child-out", help=argparse.SUPPRESS)
-    ap.add_argument("--variant", help=argparse.SUPPRESS)
-    ap.add_argument("--code-root", help=argparse.SUPPRESS)
-    ap.add_argument("--cad", help=argparse.SUPPRESS)
-    ap.add_argument("--scan", help=argparse.SUPPRESS)
-    a = ap.parse_args()
-    if a.child_out:
-        child(a)
+    a = child_or_args(ap, child, "--variant", "--code-root", "--cad", "--scan")
+    if a is None:
         return
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
     bad = [v for v in variants if v not in VARIANTS]

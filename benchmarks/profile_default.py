@@ -394,6 +394,8 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main() -> None:
+    from _common import child_or_args
+
     ap = argparse.ArgumentParser(description="profile of the default inspection against scan size")
     ap.add_argument("--sizes", default=DEFAULT_SIZES)
     ap.add_argument("--method", default="sheet")
@@ -404,13 +406,9 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "profile_default"))
     ap.add_argument("--grid", help="cases for the sheet method's parameter grid (instead of the profile)")
     ap.add_argument("--plot", action="store_true", help="also draw time and memory against size (PNG)")
-    ap.add_argument("--child-out", help=argparse.SUPPRESS)
     ap.add_argument("--components-run", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--cad", help=argparse.SUPPRESS)
-    ap.add_argument("--scan", help=argparse.SUPPRESS)
-    a = ap.parse_args()
-    if a.child_out:
-        child(a)
+    a = child_or_args(ap, child, "--cad", "--scan")
+    if a is None:
         return
     cpu = cpu_model()
     print(f"CPU: {cpu}, {os.cpu_count()} cores; load average {load_average()}", flush=True)

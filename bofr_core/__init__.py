@@ -18,7 +18,7 @@ __version__ = "0.1.0"
 #: Public name -> the module that defines it.
 _LAZY = {
     "run_inspection": "pipeline",
-    "InspectionSettings": "pipeline",
+    "InspectionSettings": "settings",
     "Inspection": "pipeline",
     "show_member": "pipeline",
     "load_inspection": "session",
@@ -40,9 +40,10 @@ if TYPE_CHECKING:
     from .errors import BofrError, Cancelled, ConvergenceError, InputError, NotPreparedError
     from .io import read_mesh
     from .mesh import Mesh
-    from .pipeline import Inspection, InspectionSettings, run_inspection, show_member
+    from .pipeline import Inspection, run_inspection, show_member
     from .progress import CancelToken, Progress
     from .session import load_inspection, write_outputs
+    from .settings import InspectionSettings
 
 
 def __getattr__(name: str) -> Any:
