@@ -31,6 +31,7 @@ from bofr_core.progress import Progress
 from bofr_core.scan_part import load_scan
 
 from . import worker as workers
+from .alignment_panel import check_alignment
 from .banner import status_note
 from .results import EXPORTERS, error_text, member_summary, preload_core
 
@@ -246,6 +247,8 @@ class SessionController(QObject):
         try:
             s = pipeline.InspectionSettings.from_dict(settings.to_dict(), "the settings")
             s.cad_units, s.scan_units = self.units["cad"], self.units["scan"]
+            if s.align:  # the GUI's words for an unfinished datum choice (one hole picked, no file)
+                check_alignment(s.alignment, self.meshes["cad"])
             s.validate()
             pipeline.make_registrar(s)  # bounds are checked here
         except (InputError, ImportError) as exc:

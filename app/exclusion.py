@@ -8,14 +8,16 @@ an undo history; the main window passes them to the next run, and a reopened
 session brings back those it ran with. :class:`ExclusionPanel` says what the
 shown inspection left out and why (clutter found by :mod:`bofr_core.isolate`,
 and the vertices excluded by hand), what is not applied yet, and the map's
-statistics, which count the part only.
+statistics, which count the part only; its Box / Lasso toggle chooses how
+the view's *exclude* mode selects (:mod:`app.scene_exclusion`).
 """
 from __future__ import annotations
 
 from typing import Any, Iterable, Optional
 
 from PySide6.QtCore import QObject, Signal
-from PySide6.QtWidgets import QGroupBox, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
+from PySide6.QtWidgets import (QButtonGroup, QGroupBox, QHBoxLayout, QLabel, QPushButton, QRadioButton, QVBoxLayout,
+                               QWidget)
 
 
 class ExclusionModel(QObject):
@@ -79,8 +81,8 @@ def exclusion_text(insp: Any, manual: list[int]) -> str:
         if manual:
             lines.append(f"{len(manual):,} vertices excluded by hand (purple): applied when the inspection runs.")
         else:
-            lines.append("Nothing excluded. <i>Exclude</i> over the 3D view: drag a box over vertices to leave "
-                         "them out.")
+            lines.append("Nothing excluded. <i>Exclude</i> over the 3D view: drag a box (or draw a lasso) over "
+                         "vertices to leave them out.")
         return "<br>".join(lines)
     iso = getattr(insp, "isolation", None)
     n_in = iso.n_input if iso is not None else insp.scan.n_vertices
@@ -112,10 +114,13 @@ class ExclusionPanel(QGroupBox):
     Signals
     -------
     undoRequested(), clearRequested()
+    shapeChanged(str)
+        ``"box"`` or ``"lasso"``: how a drag in the view's *exclude* mode selects.
     """
 
     undoRequested = Signal()
     clearRequested = Signal()
+    shapeChanged = Signal(str)
 
     def __init__(self, parent: Optional[QWidget] = None) -> None:
         super().__init__("Excluded vertices", parent)
@@ -129,8 +134,18 @@ class ExclusionPanel(QGroupBox):
         self.clear = QPushButton("Clear by hand")
         self.clear.setToolTip("Give back every vertex excluded by hand (the next run includes them)")
         self.clear.clicked.connect(self.clearRequested)
+        self.box = QRadioButton("Box")
+        self.box.setToolTip("Exclude mode selects with a rectangle: press, drag, release")
+        self.lasso = QRadioButton("Lasso")
+        self.lasso.setToolTip("Exclude mode selects with a free-form lasso: hold the left button and draw around "
+                              "the vertices; it closes back to its start on release")
+        self.box.setChecked(True)
+        self.shapes = QButtonGroup(self)
+        for button in (self.box, self.lasso):
+            self.shapes.addButton(button)
+        self.lasso.toggled.connect(lambda on: self.shapeChanged.emit("lasso" if on else "box"))
         row = QHBoxLayout()
-        for button in (self.undo, self.clear):
+        for button in (self.box, self.lasso, self.undo, self.clear):
             row.addWidget(button)
         row.addStretch(1)
         lay = QVBoxLayout(self)
@@ -138,6 +153,10 @@ class ExclusionPanel(QGroupBox):
         lay.addWidget(self.text)
         lay.addLayout(row)
         self.show_state(None, [], False)
+
+    def shape(self) -> str:
+        """``"box"`` or ``"lasso"``."""
+        return "lasso" if self.lasso.isChecked() else "box"
 
     def show_state(self, insp: Any, manual: list[int], can_undo: bool) -> None:
         """Describe ``insp``'s exclusion (None: no inspection yet) and the hand-picked ``manual``."""
@@ -150,8 +169,8 @@ class ExclusionPanel(QGroupBox):
 class ExclusionTool(QObject):
     """The hand exclusion wired between the 3D view, the session and the panel.
 
-    A box dragged in the view's *exclude* mode adds (Ctrl: removes) its
-    vertices; a new scan clears them, a shown inspection brings those it ran
+    A box or a lasso (the panel's toggle) dragged in the view's *exclude*
+    mode adds (Ctrl: removes) its vertices; a new scan clears them, a shown inspection brings those it ran
     with when it is new (a run or a reopened session), and
     :meth:`apply_to` puts them into the settings of the next run.
     """
@@ -166,6 +185,8 @@ class ExclusionTool(QObject):
         self.model.changed.connect(self._changed)
         self.panel.undoRequested.connect(self.model.undo)
         self.panel.clearRequested.connect(self.model.clear)
+        self.panel.shapeChanged.connect(self._shape)
+        scene.pickModeChanged.connect(lambda _: self._hint())
         controller.inputChanged.connect(self._input)
         controller.inspectionReady.connect(self._new_inspection)
         controller.memberChanged.connect(self._member)
@@ -174,8 +195,20 @@ class ExclusionTool(QObject):
     def _box(self, ids: Any, remove: bool) -> None:
         n = len(ids)
         (self.model.remove if remove else self.model.add)(ids)
-        self.controller.status.emit(f"{n:,} vertices in the box {'given back' if remove else 'excluded by hand'}"
+        self.controller.status.emit(f"{n:,} vertices in the {self.panel.shape()} "
+                                    f"{'given back' if remove else 'excluded by hand'}"
                                     f" ({len(self.model.ids()):,} in all): run the inspection again to apply")
+
+    def _shape(self, shape: str) -> None:
+        self.scene.box.set_shape(shape)
+        self._hint()
+
+    def _hint(self) -> None:
+        """The hint line says how the exclude mode selects now."""
+        from .scene_overlays import HINTS
+
+        if self.scene.pick_mode == "exclude":
+            self.scene.hint.setText(HINTS["exclude-lasso" if self.panel.shape() == "lasso" else "exclude"])
 
     def _changed(self, ids: list[int]) -> None:
         self.scene.show_manual(ids)

@@ -5,14 +5,15 @@
 left out (clutter found by :mod:`bofr_core.isolate`, and those excluded by
 hand), grey in the colour scale's *excluded* colour, and the vertices the
 user has selected by hand (purple dots, applied at the next run); it turns a
-box on the screen into input vertex indices. :class:`BoxSelector` is the
-rubber band: in the view's *exclude* mode it takes the left button from VTK
+box or a lasso on the screen into input vertex indices. :class:`RegionSelector`
+draws the rubber band (a box, or a free-form lasso polygon drawn while
+dragging): in the view's *exclude* mode it takes the left button from VTK
 (no camera rotation; right drag and the wheel still zoom, middle drag pans)
-and reports the box dragged.
+and reports the region dragged.
 
-The box selects *through* the part, every vertex whose projection falls in it
-(CloudCompare's segmentation tool does the same): a sheet seen from above
-loses exactly what is under the box. Indices are those of the scan as read
+A region selects *through* the part, every vertex whose projection falls in
+it (CloudCompare's segmentation tool does the same): a sheet seen from above
+loses exactly what is under the box or inside the lasso. Indices are those of the scan as read
 (input order), what :attr:`~bofr_core.pipeline.InspectionSettings.exclude_vertices`
 takes; vertices left out automatically cannot be given back by hand.
 """
@@ -22,7 +23,7 @@ from typing import Any, Optional
 
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import QEvent, QObject, QPoint, QRect, QSize, Qt, Signal
+from PySide6.QtCore import QEvent, QObject, QPoint, QRect, QSize, Qt, QTimer, Signal
 from PySide6.QtWidgets import QRubberBand, QWidget
 
 from bofr_core.isolate import USER
@@ -32,6 +33,35 @@ EXCLUDED_COLOR_FALLBACK = (158, 158, 158)
 MANUAL_COLOR = "#7b2cbf"
 #: Smallest box (widget pixels) that selects: a plain click selects nothing.
 MIN_BOX_PX = 3
+SHAPES = ("box", "lasso")
+LASSO_COLOR = "#00a5d4"
+#: A lasso point is recorded once the mouse moved this far (widget pixels) from the last one.
+LASSO_STEP_PX = 2.0
+LASSO_MAX_POINTS = 4000
+
+
+def inside_polygon(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Which points ``xy`` (n, 2) lie inside the closed ``polygon`` (k, 2),
+    even-odd rule (a self-crossing lasso selects what it encloses an odd number
+    of times, as a drawing program fills it); shape (n,) bool."""
+    xy = np.asarray(xy, float).reshape(-1, 2)
+    poly = np.asarray(polygon, float).reshape(-1, 2)
+    inside = np.zeros(len(xy), bool)
+    if len(poly) < 3 or not len(xy):
+        return inside
+    lo, hi = poly.min(axis=0), poly.max(axis=0)
+    cand = np.flatnonzero((xy[:, 0] >= lo[0]) & (xy[:, 0] <= hi[0]) & (xy[:, 1] >= lo[1]) & (xy[:, 1] <= hi[1]))
+    order = cand[np.argsort(xy[cand, 1], kind="stable")]
+    ys = xy[order, 1]
+    odd = np.zeros(len(xy), bool)
+    for (x0, y0), (x1, y1) in zip(poly, np.roll(poly, -1, axis=0)):
+        if y0 == y1:
+            continue  # a horizontal edge never crosses the ray along +x
+        # the points the ray along +x from them may cross this edge: min(y0, y1) <= y < max(y0, y1)
+        i = order[np.searchsorted(ys, min(y0, y1), "left"):np.searchsorted(ys, max(y0, y1), "left")]
+        xc = x0 + (xy[i, 1] - y0) * (x1 - x0) / (y1 - y0)
+        odd[i] ^= xy[i, 0] < xc
+    return odd
 
 
 def project_points(plotter: Any, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -69,13 +99,16 @@ def input_frame(insp: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return np.asarray(mesh.vertices, float), np.asarray(mesh.faces), reason
 
 
-class BoxSelector(QObject):
-    """A rubber band over ``widget`` while enabled.
+class RegionSelector(QObject):
+    """A rubber band over ``widget`` (a pyvista Qt plotter) while enabled: a
+    box, or a lasso (``shape``) drawn into the 3D view while dragging.
 
     Signals
     -------
-    selected(QRect, bool)
-        The box dragged (widget pixels) and whether Ctrl was held (give back).
+    selected(object, bool)
+        The region dragged -- a ``QRect`` (widget pixels) for a box, the lasso
+        polygon (k, 2) float widget pixels (x, y from the top left) -- and
+        whether Ctrl was held (give back).
     """
 
     selected = Signal(object, bool)
@@ -85,14 +118,29 @@ class BoxSelector(QObject):
         self.widget = widget
         self.band = QRubberBand(QRubberBand.Shape.Rectangle, widget)
         self.enabled = False
+        self.shape = "box"
         self._origin: Optional[QPoint] = None
         self._remove = False
+        self.lasso: list[tuple[float, float]] = []  # the lasso being drawn, widget pixels
+        self.trace: Any = None  # its 2D actor in the view while dragging
+        self._render = QTimer(self)  # one render per event-loop turn while the lasso grows
+        self._render.setSingleShot(True)
+        self._render.setInterval(0)
+        self._render.timeout.connect(self._render_now)
         widget.installEventFilter(self)
 
     def set_enabled(self, on: bool) -> None:
         self.enabled = bool(on)
         self._origin = None
         self.band.hide()
+        self._end_lasso()
+
+    def set_shape(self, shape: str) -> None:
+        """``"box"`` or ``"lasso"`` (a drag under way is dropped)."""
+        if shape not in SHAPES:
+            raise ValueError(f"shape must be one of {SHAPES}, got {shape!r}")
+        self.shape = shape
+        self.set_enabled(self.enabled)
 
     def eventFilter(self, obj: QObject, ev: QEvent) -> bool:  # noqa: N802 (Qt)
         if not self.enabled or obj is not self.widget:
@@ -102,20 +150,108 @@ class BoxSelector(QObject):
         if t == QEvent.Type.MouseButtonPress and left:
             self._origin = ev.position().toPoint()
             self._remove = bool(ev.modifiers() & Qt.KeyboardModifier.ControlModifier)
-            self.band.setGeometry(QRect(self._origin, QSize()))
-            self.band.show()
+            if self.shape == "lasso":
+                self._start_lasso(ev.position())
+            else:
+                self.band.setGeometry(QRect(self._origin, QSize()))
+                self.band.show()
             return True
         if t == QEvent.Type.MouseMove and self._origin is not None:
-            self.band.setGeometry(QRect(self._origin, ev.position().toPoint()).normalized())
+            if self.shape == "lasso":
+                self._grow_lasso(ev.position())
+            else:
+                self.band.setGeometry(QRect(self._origin, ev.position().toPoint()).normalized())
             return True
         if t == QEvent.Type.MouseButtonRelease and left and self._origin is not None:
-            rect = QRect(self._origin, ev.position().toPoint()).normalized()
+            end = ev.position().toPoint()
+            rect = QRect(self._origin, end).normalized()
             self._origin = None
             self.band.hide()
-            if rect.width() >= MIN_BOX_PX and rect.height() >= MIN_BOX_PX:
+            if self.shape == "lasso":
+                self._grow_lasso(ev.position())
+                poly = np.array(self.lasso, float)
+                self._end_lasso()
+                if len(poly) >= 3 and np.ptp(poly[:, 0]) >= MIN_BOX_PX and np.ptp(poly[:, 1]) >= MIN_BOX_PX:
+                    self.selected.emit(poly, self._remove)
+            elif rect.width() >= MIN_BOX_PX and rect.height() >= MIN_BOX_PX:
                 self.selected.emit(rect, self._remove)
             return True
         return t in (QEvent.Type.MouseButtonRelease, QEvent.Type.MouseButtonDblClick) and left
+
+    # ------------------------------------------------------------------ the lasso drawn in the view
+    def _start_lasso(self, pos: Any) -> None:
+        from vtkmodules.vtkCommonCore import vtkPoints
+        from vtkmodules.vtkCommonDataModel import vtkCellArray, vtkPolyData
+        from vtkmodules.vtkRenderingCore import vtkActor2D, vtkPolyDataMapper2D
+
+        self._end_lasso()
+        self.lasso = [(float(pos.x()), float(pos.y()))]
+        poly = vtkPolyData()
+        poly.SetPoints(vtkPoints())
+        poly.SetLines(vtkCellArray())
+        mapper = vtkPolyDataMapper2D()
+        mapper.SetInputData(poly)
+        actor = vtkActor2D()
+        actor.SetMapper(mapper)
+        actor.GetProperty().SetColor(*[int(LASSO_COLOR[i:i + 2], 16) / 255.0 for i in (1, 3, 5)])
+        actor.GetProperty().SetLineWidth(2.0)
+        self.trace = actor
+        self.widget.renderer.AddViewProp(actor)
+        self._update_trace()
+
+    def _grow_lasso(self, pos: Any) -> None:
+        p = (float(pos.x()), float(pos.y()))
+        last = self.lasso[-1] if self.lasso else None
+        if last is not None and np.hypot(p[0] - last[0], p[1] - last[1]) < LASSO_STEP_PX:
+            return
+        if len(self.lasso) < LASSO_MAX_POINTS:
+            self.lasso.append(p)
+            self._update_trace()
+
+    def display_points(self) -> np.ndarray:
+        """The lasso in VTK display pixels (origin bottom left), shape (k, 2)."""
+        r = self.widget.devicePixelRatioF() or 1.0
+        xy = np.array(self.lasso, float).reshape(-1, 2)
+        return np.c_[xy[:, 0] * r, (self.widget.height() - 1 - xy[:, 1]) * r]
+
+    def _update_trace(self) -> None:
+        """The polyline drawn so far, closed back to its start (what will be selected)."""
+        from vtkmodules.vtkCommonCore import vtkPoints
+        from vtkmodules.vtkCommonDataModel import vtkCellArray
+
+        if self.trace is None:
+            return
+        d = self.display_points()
+        pts = vtkPoints()
+        for x, y in d:
+            pts.InsertNextPoint(float(x), float(y), 0.0)
+        lines = vtkCellArray()
+        k = len(d)
+        if k >= 2:
+            lines.InsertNextCell(k + 1)
+            for i in list(range(k)) + [0]:
+                lines.InsertCellPoint(i)
+        poly = self.trace.GetMapper().GetInput()
+        poly.SetPoints(pts)
+        poly.SetLines(lines)
+        poly.Modified()
+        self._render.start()
+
+    def _end_lasso(self) -> None:
+        self.lasso = []
+        if self.trace is not None:
+            self.widget.renderer.RemoveViewProp(self.trace)
+            self.trace = None
+            self._render.start()
+
+    def _render_now(self) -> None:
+        # the view's renders are suppressed between its own (pyvista); the lasso renders the window itself
+        ren_win = getattr(self.widget, "ren_win", None)
+        if ren_win is not None and not getattr(self.widget, "_closed", False):
+            ren_win.Render()
+
+
+BoxSelector = RegionSelector  # the name it had when it drew boxes only
 
 
 class ExclusionLayer:
@@ -192,6 +328,18 @@ class ExclusionLayer:
         inside = ((xy[:, 0] >= rect.left()) & (xy[:, 0] <= rect.right()) & (xy[:, 1] >= rect.top())
                   & (xy[:, 1] <= rect.bottom()) & (np.abs(depth) <= 1.0))
         return np.flatnonzero(inside)
+
+    def in_lasso(self, polygon: np.ndarray) -> np.ndarray:
+        """Input indices of the vertices shown inside the closed ``polygon``
+        (k, 2) widget pixels, ascending."""
+        if not self.n_input:
+            return np.zeros(0, np.int64)
+        xy, depth = project_points(self.plotter, self.positions)
+        return np.flatnonzero(inside_polygon(xy, polygon) & (np.abs(depth) <= 1.0))
+
+    def in_region(self, region: Any) -> np.ndarray:
+        """:meth:`in_box` of a ``QRect``, else :meth:`in_lasso` of a polygon."""
+        return self.in_box(region) if isinstance(region, QRect) else self.in_lasso(region)
 
     def selectable(self, ids: np.ndarray) -> np.ndarray:
         """Of ``ids``, those a user may exclude: the part's and those already excluded by hand."""

@@ -4,8 +4,9 @@
 What :class:`app.scene_view.SceneView` draws over the part for the
 inspector's tools (the probed point, the numbered callouts, the section
 planes' traces, a measured distance, the defect regions and the hole
-labels) and the picking of a point under a pixel; plain functions of a
-pyvista plotter, drawing without rendering (the view renders once).
+labels, the datum holes of a hole alignment) and the picking of a point or a
+hole under a pixel; plain functions of a pyvista plotter, drawing without
+rendering (the view renders once).
 """
 from __future__ import annotations
 
@@ -16,6 +17,15 @@ import pyvista as pv
 
 PROBE_COLOR, CALLOUT_COLOR, SECTION_COLOR = "#ffd400", "#202020", "#3d2b1f"
 REGION_COLOR = "#e7298a"
+#: Datum holes: the primary (position) and the secondary (rotation); the other CAD holes' names.
+DATUM_COLORS, HOLE_NAME_COLOR = ("#0050d0", "#e06000"), "#404850"
+DATUM_ROLES = ("primary: position", "secondary: rotation")
+DATUM_ACTORS = ("datum_loops", "datum_labels", "datum_names")
+#: The highlight ring around a datum hole: its radius, times the hole's (clear of the CAD's edge lines
+#: drawn on the hole's edge), its segments, and how far it is lifted off the surface, times the radius.
+RING, RING_SEGMENTS, RING_LIFT = 1.6, 64, 0.1
+#: A click off the surface picks the hole whose centre is this close on the screen (plus its radius), pixels.
+HOLE_PICK_PX = 12.0
 PICKABLE = ("registered", "cad", "scan")
 """Actors a click picks on, first shown first."""
 #: The hint line over the 3D view: what a click does in each mode.
@@ -27,6 +37,13 @@ HINTS = {
     "measure2": "Measure: click the second point; the distance shows in the view and the status bar.",
     "exclude": "Exclude: drag a box over vertices to leave them out (Ctrl+drag: give them back), then run again. "
                "Right drag or wheel: zoom; middle drag: pan.",
+    "exclude-lasso": "Exclude: draw a lasso (hold the left button and drag around the vertices) to leave them out "
+                     "(Ctrl+drag: give them back), then run again. Right drag or wheel: zoom; middle drag: pan.",
+    "datum": "Datums: click on the CAD near a hole: it becomes the PRIMARY datum (fixes the position). "
+             "Drag: rotate; wheel: zoom.",
+    "datum2": "Datums: click near a second hole: the SECONDARY datum (fixes the rotation); a click on a picked "
+              "hole unpicks it.",
+    "datum-full": "Datums: both holes are picked; click a picked hole to unpick it, or Clear in Alignment.",
 }
 
 
@@ -176,3 +193,101 @@ def draw_focus(plotter: Any, center: Sequence[float], radius: float) -> None:
     plotter.add_mesh(marker, name="focus", style="wireframe", color="#202020", opacity=0.2, line_width=1,
                      render=False, reset_camera=False)
     plotter.reset_camera_clipping_range()
+
+
+# ---------------------------------------------------------------------------- datum holes
+def remove_datums(plotter: Any) -> None:
+    """Remove the datum actors (:data:`DATUM_ACTORS` and their point-label parts)."""
+    for name in DATUM_ACTORS:
+        for n in (name, f"{name}-points", f"{name}-labels"):
+            if n in plotter.actors:
+                plotter.remove_actor(n, render=False)
+
+
+def draw_datums(plotter: Any, holes: Sequence[Any], picks: Sequence[str]) -> None:
+    """The CAD's holes named (``datum_names``) and the picked datum holes
+    highlighted: a thick ring around each, coloured by role
+    (``datum_loops``), and labelled ``H2 primary: position`` (``datum_labels``).
+
+    Parameters
+    ----------
+    holes : sequence of HoleResult
+        The nominal holes (:func:`app.alignment_panel.cad_holes`): ``name``,
+        ``nominal_center``, ``nominal_radius``, ``normal``.
+    picks : sequence of str
+        The datum holes' names, primary first.
+    """
+    remove_datums(plotter)
+    by_name = {h.name: h for h in holes}
+    others = [h for h in holes if h.name not in picks]
+    if others:
+        plotter.add_point_labels(np.array([h.nominal_center for h in others], float), [h.name for h in others],
+                                 name="datum_names", font_size=11, text_color=HOLE_NAME_COLOR, shape_opacity=0.4,
+                                 point_color=HOLE_NAME_COLOR, point_size=5, always_visible=True, render=False)
+    chosen = [(k, by_name[n]) for k, n in enumerate(picks[:2]) if n in by_name]
+    if not chosen:
+        return
+    t = np.linspace(0.0, 2.0 * np.pi, RING_SEGMENTS, endpoint=False)
+    pts, lines, colours = [], [], []
+    for k, h in chosen:
+        for side in (1.0, -1.0):  # just off the surface on both sides: in front of it from either side
+            start = RING_SEGMENTS * len(pts)
+            pts.append(datum_ring(h, t, side))
+            lines.append(np.r_[RING_SEGMENTS + 1, start + np.arange(RING_SEGMENTS), start])
+            colours.append(np.tile([int(DATUM_COLORS[k][i:i + 2], 16) for i in (1, 3, 5)], (RING_SEGMENTS, 1)))
+    poly = pv.PolyData(np.concatenate(pts), lines=np.concatenate(lines))
+    poly.point_data["rgb"] = np.concatenate(colours).astype(np.uint8)
+    plotter.add_mesh(poly, name="datum_loops", scalars="rgb", rgb=True, line_width=4, pickable=False, lighting=False,
+                     show_scalar_bar=False, render=False, reset_camera=False)
+    plotter.add_point_labels(np.array([h.nominal_center for _, h in chosen], float),
+                             [f"{h.name} {DATUM_ROLES[k]}" for k, h in chosen], name="datum_labels", font_size=13,
+                             text_color="white", shape_color="#303030", shape_opacity=0.85,
+                             point_color=DATUM_COLORS[0], point_size=6, always_visible=True, render=False)
+
+
+def datum_ring(hole: Any, t: np.ndarray, side: float = 1.0) -> np.ndarray:
+    """Points (k, 3) of the highlight ring around a datum hole at angles ``t``
+    (k,): :data:`RING` times its radius around its centre, lifted by
+    :data:`RING_LIFT` times its radius along ``side`` times its normal (the
+    surface, opaque or translucent, would hide or tint a ring drawn on it)."""
+    n = np.asarray(hole.normal, float)
+    n = n / (np.linalg.norm(n) or 1.0)
+    u = _in_plane_unit(n)
+    w = np.cross(n, u)
+    r = float(hole.nominal_radius)
+    c = np.asarray(hole.nominal_center, float) + side * RING_LIFT * r * n
+    return c + RING * r * (np.cos(t)[:, None] * u + np.sin(t)[:, None] * w)
+
+
+def hole_at(plotter: Any, holes: Sequence[Any], point: Optional[np.ndarray], display_xy: Sequence[float]) -> Any:
+    """The hole a datum click picks: the nominal hole whose centre is nearest to
+    the ``point`` clicked on the part (mm), or, for a click off the surface
+    (``point`` None: in a hole's opening), the hole whose centre is within
+    its projected radius plus :data:`HOLE_PICK_PX` of the click's display pixel
+    (VTK's origin: bottom left); None when there is none."""
+    if not len(holes):
+        return None
+    c = np.array([h.nominal_center for h in holes], float)
+    if point is not None:
+        return holes[int(np.argmin(np.linalg.norm(c - np.asarray(point, float), axis=1)))]
+    ren = plotter.renderer
+    best, best_d = None, np.inf
+    for h, centre in zip(holes, c):
+        ren.SetWorldPoint(*centre, 1.0)
+        ren.WorldToDisplay()
+        x0, y0, _ = ren.GetDisplayPoint()
+        edge = centre + float(h.nominal_radius) * _in_plane_unit(np.asarray(h.normal, float))
+        ren.SetWorldPoint(*edge, 1.0)
+        ren.WorldToDisplay()
+        x1, y1, _ = ren.GetDisplayPoint()
+        d = float(np.hypot(display_xy[0] - x0, display_xy[1] - y0))
+        if d <= np.hypot(x1 - x0, y1 - y0) + HOLE_PICK_PX and d < best_d:
+            best, best_d = h, d
+    return best
+
+
+def _in_plane_unit(n: np.ndarray) -> np.ndarray:
+    """A unit vector normal to ``n`` (to reach a hole's edge from its centre)."""
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(n, a)
+    return u / (np.linalg.norm(u) or 1.0)

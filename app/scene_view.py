@@ -9,10 +9,11 @@ table recipe, so a deviation has the same colour on screen and on paper) or
 by strain, with a scalar bar; the Grubbs defect regions outlined and
 labelled; hole position deviations labelled; the probed point, the numbered
 callouts and the section planes; the scan vertices left out of the
-inspection (grey) and those excluded by hand, chosen with a box
+inspection (grey) and those excluded by hand, chosen with a box or a lasso
 (:mod:`app.scene_exclusion`); top / front / iso / fit views; PNG screenshots.
 A click (press and release without a drag) on the part emits
-:attr:`SceneView.pointPicked`, or collects the two points of a section.
+:attr:`SceneView.pointPicked`, or collects the two points of a section, or
+(*datum* mode) emits :attr:`SceneView.datumPicked` to pick a datum hole.
 
 Meshes arrive as core :class:`~bofr_core.mesh.Mesh` objects and results as
 frozen core :class:`~bofr_core.pipeline.Inspection` objects; the view renders
@@ -66,7 +67,8 @@ class SceneView(QWidget):
     pointPicked = Signal(object)  # ndarray (3,): a click on the part, CAD frame, mm
     sectionPicked = Signal(object, object)  # the two points of a section plane
     distanceMeasured = Signal(float, object, object)  # mm, the two points
-    boxSelected = Signal(object, bool)  # input vertex indices in a dragged box, give back (Ctrl)
+    boxSelected = Signal(object, bool)  # input vertex indices in a dragged box or lasso, give back (Ctrl)
+    datumPicked = Signal(object, object)  # datum mode: the point clicked (or None: no surface), display (x, y)
     pickModeChanged = Signal(str)
 
     def __init__(self, parent: Optional[QWidget] = None) -> None:
@@ -132,8 +134,8 @@ class SceneView(QWidget):
         self.exclude = QToolButton()
         self.exclude.setText("Exclude")
         self.exclude.setCheckable(True)
-        self.exclude.setToolTip("Exclude scan vertices by hand: drag a box over the part (Ctrl+drag gives them "
-                                "back); run the inspection again to apply (Ctrl+E)")
+        self.exclude.setToolTip("Exclude scan vertices by hand: drag a box or a lasso (chosen in Excluded vertices) "
+                                "over the part (Ctrl+drag gives them back); run the inspection again to apply (Ctrl+E)")
         self.exclude.toggled.connect(lambda on: self.set_pick_mode("exclude" if on else "probe"))
         row.addWidget(self.exclude)
         self.hint = QLabel(HINTS["probe"])
@@ -339,9 +341,9 @@ class SceneView(QWidget):
     # ------------------------------------------------------------------ clicks: probes and section points
     def set_pick_mode(self, mode: str) -> None:
         """What a click does: ``"probe"`` the part, collect the two points
-        of a ``"section"`` or of a distance to ``"measure"``, or (a drag)
-        select a box of vertices to ``"exclude"``."""
-        self.pick_mode = mode if mode in ("probe", "exclude") + TWO_POINT_MODES else "probe"
+        of a ``"section"`` or of a distance to ``"measure"``, pick a ``"datum"``
+        hole, or (a drag) select a box or a lasso of vertices to ``"exclude"``."""
+        self.pick_mode = mode if mode in ("probe", "exclude", "datum") + TWO_POINT_MODES else "probe"
         self._section_first = None
         self.hint.setText(HINTS[self.pick_mode])
         self.box.set_enabled(self.pick_mode == "exclude")
@@ -354,7 +356,7 @@ class SceneView(QWidget):
         self.pickModeChanged.emit(self.pick_mode)
 
     def _on_box(self, rect, remove: bool) -> None:
-        ids = self.exclusion.in_box(rect)
+        ids = self.exclusion.in_region(rect)
         self.boxSelected.emit(ids if remove else self.exclusion.selectable(ids), bool(remove))
 
     def show_manual(self, ids) -> None:
@@ -371,6 +373,9 @@ class SceneView(QWidget):
         if start is None or abs(x - start[0]) > CLICK_PX or abs(y - start[1]) > CLICK_PX:
             return  # a drag: the camera moved
         p = self.pick(x, y)
+        if self.pick_mode == "datum":  # a datum hole: a click in its opening (no surface there) picks it too
+            self.datumPicked.emit(p, (x, y))
+            return
         if p is None:
             return
         mode = self.pick_mode

@@ -4,8 +4,9 @@
 A form over :class:`bofr_core.pipeline.InspectionSettings`: method, budget,
 tolerance, QoS noise threshold, CPD outlier weight, the search bounds of the
 method's two parameters (read from the registrar's ``parameters``), optional
-material for the elastic limit, seed, the search's time limit, and a few
-advanced settings. Defaults
+material for the elastic limit, seed, the search's time limit, the rigid
+alignment (:class:`app.alignment_panel.AlignmentPanel`: best fit, hole
+datums picked on the CAD, an RPS file) and a few advanced settings. Defaults
 are the CLI's (the dataclass defaults); every field has a tooltip; the
 values are remembered in a :class:`QSettings`.
 """
@@ -23,6 +24,8 @@ from PySide6.QtWidgets import (QCheckBox, QComboBox, QDoubleSpinBox, QFormLayout
 from bofr_core import pipeline
 from bofr_core.errors import InputError
 from bofr_core.registration import METHODS
+
+from .alignment_panel import AlignmentPanel
 
 STORE_KEY = "settings/inspection"
 
@@ -154,6 +157,8 @@ class SettingsPanel(QWidget):
         mf.addRow("Yield strength", self.yield_strength)
         mf.addRow("Young's modulus", self.youngs)
 
+        self.alignment = AlignmentPanel()
+
         self.advanced = QGroupBox("Advanced")
         self.align = QCheckBox("Rigid pre-alignment")
         self.align.setToolTip("Rigidly pre-align the scan onto the CAD before the flexible registration "
@@ -174,12 +179,14 @@ class SettingsPanel(QWidget):
         lay = QVBoxLayout(self)
         lay.setContentsMargins(4, 4, 4, 4)
         lay.addLayout(form)
+        lay.addWidget(self.alignment)
         lay.addWidget(self.bounds_box)
         lay.addWidget(self.material)
         lay.addWidget(self.advanced)
         lay.addStretch(1)
 
         self.method.currentIndexChanged.connect(self._on_method)
+        self.align.toggled.connect(self.alignment.setEnabled)  # no pre-alignment: nothing to choose
         self.set_settings(d)
 
     # ------------------------------------------------------------------ method and bounds
@@ -238,7 +245,7 @@ class SettingsPanel(QWidget):
             max_scan_triangles=self.max_tri.value(), workers=self.workers.value(),
             elastic_limit=self.material.isChecked(), yield_strength_mpa=self.yield_strength.value(),
             youngs_modulus_mpa=self.youngs.value(), bounds=self._read_bounds(), alpha=self.alpha.value(),
-            time_limit=self.time_limit.value() or None,
+            time_limit=self.time_limit.value() or None, alignment=self.alignment.text(),
         )
 
     def set_settings(self, s: pipeline.InspectionSettings) -> None:
@@ -256,6 +263,8 @@ class SettingsPanel(QWidget):
         self.w.setEnabled(METHODS[self._current_method].uses_outlier_weight)
         self.seed.setValue(int(s.seed))
         self.align.setChecked(bool(s.align))
+        self.alignment.setEnabled(bool(s.align))
+        self.alignment.set_text(s.alignment)
         self.max_tri.setValue(int(s.max_scan_triangles))
         self.workers.setValue(int(s.workers))
         self.material.setChecked(bool(s.elastic_limit))
@@ -289,7 +298,9 @@ class SettingsPanel(QWidget):
             doc = json.loads(str(raw))
             s = pipeline.InspectionSettings.from_dict(doc.get("settings", {}))
             s.select = None
+            alignment, s.alignment = s.alignment, "best-fit"  # shown as saved, even unfinished (one hole picked)
             s.validate()
+            s.alignment = alignment
             bbm = {m: {k: (float(v[0]), float(v[1])) for k, v in b.items()}
                    for m, b in doc.get("bounds_by_method", {}).items() if m in METHODS}
         except (ValueError, TypeError, KeyError, AttributeError, InputError):

@@ -1,7 +1,8 @@
 """Excluded scan vertices in the GUI (issue 10), driven as a user would: the
 clutter the core leaves out drawn grey and kept out of the map's statistics;
 a box dragged over the 3D view excludes vertices by hand (Ctrl gives them
-back, Undo), the run takes them, the session keeps them; the time limit field;
+back, Undo), the run takes them, the session keeps them; a lasso drawn while
+dragging selects what it encloses; the time limit field;
 the banner and the status line when registrations did not converge or the
 time guard stopped the search."""
 from __future__ import annotations
@@ -13,7 +14,7 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QPoint, Qt
 
-from app.scene_exclusion import project_points
+from app.scene_exclusion import LASSO_COLOR, inside_polygon, project_points
 from app.scene_overlays import HINTS
 from bofr_core import pipeline
 from bofr_core.io import write_mesh
@@ -138,6 +139,78 @@ def test_box_selection_excludes_and_the_run_and_session_keep_it(window, qtbot, c
     c.open_session(tmp_path)
     qtbot.waitUntil(lambda: c.inspection is not insp and c.inspection is not None and not c.busy, timeout=30_000)
     assert ex.model.ids() == ids.tolist()  # the reopened session brings its exclusion back
+
+
+def lasso(qtbot, scene, corners, modifier=Qt.KeyboardModifier.NoModifier, release=True):
+    """Draw a lasso on the 3D view through the screen positions of 3D points ``corners``
+    (the left button held, several moves per side); returns the corners' widget pixels."""
+    scene.render_now()
+    px = [QPoint(round(x), round(y)) for x, y in (scene.display_position(p) for p in corners)]
+    qtbot.mousePress(scene.plotter, Qt.MouseButton.LeftButton, modifier, px[0])
+    for a, b in zip(px, px[1:] + px[:1]):
+        for t in np.linspace(0.0, 1.0, 9)[1:]:
+            qtbot.mouseMove(scene.plotter, QPoint(round(a.x() + (b.x() - a.x()) * t),
+                                                  round(a.y() + (b.y() - a.y()) * t)))
+    if release:
+        qtbot.mouseRelease(scene.plotter, Qt.MouseButton.LeftButton, modifier, px[0])
+    return px
+
+
+def test_inside_polygon_even_odd():
+    square = np.array([[0, 0], [10, 0], [10, 10], [0, 10]], float)
+    pts = np.array([[5, 5], [-1, 5], [11, 5], [5, 11], [0.5, 9.5], [9.99, 0.01]])
+    assert inside_polygon(pts, square).tolist() == [True, False, False, False, True, True]
+    bow = np.array([[0, 0], [10, 10], [10, 0], [0, 10]], float)  # a self-crossing lasso: two lobes
+    assert inside_polygon(np.array([[2, 5], [8, 5], [5, 2], [5, 8]]), bow).tolist() == [True, True, False, False]
+    assert not inside_polygon(pts, square[:2]).any()  # fewer than three points enclose nothing
+    rng = np.random.default_rng(1)  # a wiggly, self-crossing path against the plain crossing test
+    t = np.linspace(0.0, 6.0 * np.pi, 300)
+    path = np.c_[50 + (20 + 15 * np.sin(5 * t)) * np.cos(t), 50 + (20 + 15 * np.sin(3 * t)) * np.sin(t)]
+    xy = rng.uniform(0.0, 100.0, (20_000, 2))
+    plain = np.zeros(len(xy), bool)
+    for (x0, y0), (x1, y1) in zip(path, np.roll(path, -1, axis=0)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            plain ^= ((y0 > xy[:, 1]) != (y1 > xy[:, 1])) & (xy[:, 0] < x0 + (xy[:, 1] - y0) * (x1 - x0) / (y1 - y0))
+    got = inside_polygon(xy, path)
+    assert np.array_equal(got, plain) and 0 < got.sum() < len(xy)
+
+
+def test_lasso_selects_what_it_encloses_and_is_drawn_while_dragging(window, qtbot, core_inspection):
+    c, sc, ex = window.controller, window.scene, window.exclusion
+    c.adopt(core_inspection)
+    wait_idle(qtbot, window)
+    sc.view_top()
+    qtbot.mouseClick(ex.panel.lasso, Qt.MouseButton.LeftButton)
+    assert sc.box.shape == "lasso"
+    qtbot.mouseClick(sc.exclude, Qt.MouseButton.LeftButton)
+    assert sc.pick_mode == "exclude" and sc.hint.text() == HINTS["exclude-lasso"]
+    tri = [(-5.0, -5.0, 0.0), (150.0, -5.0, 0.0), (-5.0, 150.0, 0.0)]  # inside: x + y < 145
+    cam = tuple(sc.plotter.camera.position)
+    px = lasso(qtbot, sc, tri, release=False)
+    assert sc.box.trace is not None and len(sc.box.lasso) > 12  # drawn while dragging
+    img = sc.image()
+    lasso_rgb = np.array([int(LASSO_COLOR[i:i + 2], 16) for i in (1, 3, 5)])
+    for a, b in zip(px, px[1:] + px[:1]):  # the middle of each side, the closing one included, is drawn
+        x, y = (a.x() + b.x()) // 2, (a.y() + b.y()) // 2
+        near = img[y - 2:y + 3, x - 2:x + 3].reshape(-1, 3).astype(int)
+        assert np.abs(near - lasso_rgb).sum(axis=1).min() < 60, (x, y)
+    qtbot.mouseRelease(sc.plotter, Qt.MouseButton.LeftButton, Qt.KeyboardModifier.NoModifier, px[0])
+    assert sc.box.trace is None and tuple(sc.plotter.camera.position) == cam  # gone, and the view did not turn
+    assert np.abs(sc.image().reshape(-1, 3).astype(int) - lasso_rgb).sum(axis=1).min() > 60
+    v = core_inspection.registered.vertices
+    ids = np.array(ex.model.ids())
+    s = v[:, 0] + v[:, 1]
+    assert set(np.flatnonzero(s < 145 - 2 * MARGIN)) <= set(ids.tolist())
+    assert np.all(s[ids] < 145 + 2 * MARGIN)  # the lasso's box holds more: (100, 100) is not taken
+    assert sc.plotter.actors["manual"].mapper.dataset.n_points == len(ids)
+    assert "in the lasso excluded by hand" in window.statusBar().currentMessage()
+    lasso(qtbot, sc, [(-5.0, -5.0, 0.0), (60.0, -5.0, 0.0), (-5.0, 60.0, 0.0)], Qt.KeyboardModifier.ControlModifier)
+    back = np.array(ex.model.ids())
+    assert 0 < len(back) < len(ids) and np.all(s[back] > 55 - 2 * MARGIN)  # Ctrl gave the small corner back
+    qtbot.mouseClick(ex.panel.box, Qt.MouseButton.LeftButton)
+    assert sc.box.shape == "box" and sc.hint.text() == HINTS["exclude"]
+    for w in (ex.panel.box, ex.panel.lasso, ex.panel.undo, ex.panel.clear):
+        assert w.toolTip()
 
 
 def test_the_time_limit_field_and_the_warnings_of_a_stopped_search(window, qtbot, demo_paths):
