@@ -20,6 +20,10 @@ SMALLEST_SECOND = "smallest-second"  # BOFR-1: smallest second objective
 # Eq. 7 with each axis's range floored at its criterion's resolution
 # (bofr_core.search.CRITERIA_RESOLUTION): differences below it are ties, not a trade-off.
 NEAREST_ORIGIN_RESOLVED = "nearest-origin-resolved"
+# The earliest evaluation tied with the front's best value on every axis (obj1, obj2, QoS) within
+# its resolution: a choice that the objectives' noise cannot move; nearest-origin-resolved when
+# no evaluation is tied on every axis (a real trade-off). docs/search.md, "Objectives and selection".
+EARLIEST_TIED = "earliest-tied"
 
 
 def _sheet(w: float) -> Registrar:
@@ -49,7 +53,8 @@ class Method:
     objectives : (str, str)
         The search's two objectives (criteria names).
     selection : str
-        :data:`NEAREST_ORIGIN`, :data:`NEAREST_ORIGIN_RESOLVED` or :data:`SMALLEST_SECOND`.
+        :data:`NEAREST_ORIGIN`, :data:`NEAREST_ORIGIN_RESOLVED`, :data:`EARLIEST_TIED` or
+        :data:`SMALLEST_SECOND`.
     default_evals : int
         Default black-box budget.
     block_size : int
@@ -85,7 +90,12 @@ class Method:
 # the strain changes), so 8 evaluations, on the scan simplified to 4,000
 # triangles, are enough (more find members with a little less strain, not a
 # better inspection); the selected one is then registered again on the full
-# registration mesh (docs/registration-sheet.md). CPD
+# registration mesh (docs/registration-sheet.md). Its front is flat (fits within
+# hundredths of a micrometre, strains within a microstrain), so which member is
+# least strained is noise: another tessellation of the CAD (case B, STEP) or of
+# the scan (R4, a point cloud: a dent by 23 um) moved the choice (issues 13, 10).
+# It selects the earliest evaluation tied with the best on every axis (the start
+# point when it is tied), which that noise cannot move. CPD
 # evaluations cost about 1 s each: with model searches off and blocks of 4 poll
 # points both cores work (case A1, 50 evaluations: 31-34 s instead of 48 s,
 # same member).
@@ -93,7 +103,7 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("sheet", "Thin sheet (default)", "thin-sheet registrar (bending free, stretch penalised)",
-               ("fit", "strain"), NEAREST_ORIGIN_RESOLVED, 8, 2, True, False, _sheet, search_triangles=4000),
+               ("fit", "strain"), EARLIEST_TIED, 8, 2, True, False, _sheet, search_triangles=4000),
         Method("bofr2", "BOFR-2: nonrigid CPD, QoS selection",
                "BOFR-2: nonrigid CPD, objectives Hausdorff / strain, QoS selection",
                ("hausdorff", "strain"), NEAREST_ORIGIN, 50, 4, False, True, _cpd),

@@ -35,7 +35,8 @@ CRITERIA_NAMES = ("hausdorff", "strain", "stretch", "qos", "fit")
 CRITERIA_RESOLUTION = {"hausdorff": 1e-3, "fit": 1e-3, "stretch": 1e-3, "strain": 1e-6, "qos": 1.0}
 """Smallest difference of each criterion that counts as a trade-off (mm, -, mm, -, percent): 1 um
 (a 25th of the scanner noise), a microstrain, one percentage point of QoS. Used by the
-``nearest-origin-resolved`` selection rule (:mod:`bofr_core.registration.methods`)."""
+``nearest-origin-resolved`` and ``earliest-tied`` selection rules (:mod:`bofr_core.registration.methods`):
+differences below it are ties."""
 
 _FLOAT_KEYS = ("hausdorff", "strain", "stretch", "qos", "fit", "max_vertex_strain", "seconds", "register_seconds",
                "criteria_seconds")

@@ -341,6 +341,82 @@ def test_select_member_ties_zero_range_single():
     assert i == 1 and "only" in why
 
 
+def _flat_front(rng, n=12):
+    """A thin sheet's flat front: fits within 0.04 um, strains within 0.4 microstrain, QoS within
+    0.1 % (case R1's, 20 evaluations: 0.04 um, 0.7 microstrain, 0.1 %); index 0 the start point."""
+    fit = 0.016958 + 4e-5 * rng.random(n)
+    strain = 1.913e-5 + 4e-7 * rng.random(n)
+    qos = 20.70 + 0.1 * rng.random(n)
+    return [ev(i, 23.31, strain[i], qos[i], fit=fit[i]) for i in range(n)]
+
+
+def _front_of(evs):
+    return pareto_front(np.array([[e.fit, e.strain] for e in evs]), np.array([e.feasible for e in evs]))
+
+
+def _perturbed(evs, rng, fit_mm=2e-5, strain=2e-7, qos=0.05):
+    """The same members with the objectives moved by noise (another tessellation of the CAD or scan)."""
+    return [ev(e.index, e.hausdorff, e.strain + strain * rng.standard_normal(), e.qos + qos * rng.standard_normal(),
+               fit=e.fit + fit_mm * rng.standard_normal()) for e in evs]
+
+
+def test_sheet_near_ties_select_the_same_member_under_a_tiny_perturbation():
+    assert get_method("sheet").selection == "earliest-tied"
+    assert get_method("bofr2").selection == "nearest-origin" and get_method("bofr1").selection == "smallest-second"
+    rng = np.random.default_rng(1)
+    base = _flat_front(rng)
+    i0, why = select_member(base, _front_of(base), "sheet")
+    assert i0 == 0 and "evaluation 0 (the start point)" in why and "tied with the best" in why
+    new, old = set(), set()
+    for _ in range(40):
+        evs = _perturbed(base, rng)
+        front = _front_of(evs)
+        new.add(select_member(evs, front, "sheet")[0])
+        old.add(select_member(evs, front, "bofr2", objectives=("fit", "strain"))[0])
+    assert new == {0}
+    assert len(old) > 3  # Eq. 7 on the same fronts: the noise chooses
+    # The start point dominated by less than the resolutions (off the front) is still a tie, and chosen.
+    evs = [ev(0, 23.31, 1.95e-5, 20.8, fit=0.0169576), ev(1, 23.31, 1.94e-5, 20.8, fit=0.0169570),
+           ev(2, 23.31, 1.92e-5, 20.7, fit=0.0169600)]
+    assert _front_of(evs) == [1, 2]
+    i, why = select_member(evs, [1, 2], "sheet")
+    assert i == 0 and "dominated" not in why and "start point" in why
+
+
+def test_sheet_clear_winner_is_still_chosen():
+    rng = np.random.default_rng(2)
+    base = _flat_front(rng)
+    # A member with 5 microstrain less at the same fit: resolved, so it wins wherever it is ...
+    base[7] = ev(7, 23.31, 1.4e-5, 20.75, fit=0.016970)
+    assert select_member(base, _front_of(base), "sheet")[0] == 7
+    # ... and keeps winning under the same noise.
+    assert {select_member(e, _front_of(e), "sheet")[0] for e in (_perturbed(base, rng) for _ in range(20))} == {7}
+    # 3 um better fit at the same strain wins too.
+    base[7] = ev(7, 23.31, 1.92e-5, 20.75, fit=0.013970)
+    i, why = select_member(base, _front_of(base), "sheet")
+    assert i == 7 and "evaluation 7 (a front member)" in why
+    # Failed and infeasible evaluations are never chosen, however early.
+    evs = [ev(0, 1, 1e-5, 5.0, fit=0.01, ok=False), ev(1, 1, 1e-5, 5.0, fit=0.01, feasible=False),
+           ev(2, 1, 1e-5, 5.0, fit=0.01), ev(3, 1, 1e-5, 5.0, fit=0.01)]
+    assert select_member(evs, [2, 3], "sheet")[0] == 2
+    # A real trade-off (no evaluation tied on every axis): Eq. 7 with resolved ranges chooses.
+    evs = [ev(0, 1, 4e-5, 6.0, fit=0.010), ev(1, 1, 2e-6, 6.0, fit=0.060), ev(2, 1, 1e-5, 6.0, fit=0.020)]
+    i, why = select_member(evs, [0, 1, 2], "sheet")
+    assert i == 2 and why.startswith("nearest the origin")
+
+
+def test_sheet_rule_deterministic_and_serial_equals_parallel(problem):
+    scan, cad, cq = problem
+    reg = prepared(PullRegistrar, problem)
+    r1 = run_search(reg, scan, cad, SearchSettings(method="sheet", budget=10, workers=1), cad_query=cq)
+    r1b = run_search(reg, scan, cad, SearchSettings(method="sheet", budget=10, workers=1), cad_query=cq)
+    r2 = run_search(reg, scan, cad, SearchSettings(method="sheet", budget=10, workers=2), cad_query=cq)
+    assert records(r1) == records(r1b) == records(r2)
+    assert r1.objectives == ("fit", "strain") and r1.selected == r1.recommended is not None
+    # the search's choice is the rule's on its own evaluations (a reopened session recomputes it)
+    assert select_member(r1.evaluations, r1.pareto, "sheet")[0] == r1.selected
+
+
 def test_select_member_bofr1_and_by_index():
     evs = [ev(0, 0.1, 0.9, 50, st=3.0), ev(1, 0.5, 0.5, 10, st=1.0), ev(2, 0.9, 0.1, 40, st=1.0),
            ev(3, 9, 9, 99, st=9.0), ev(4, 1, 1, 1, ok=False)]
