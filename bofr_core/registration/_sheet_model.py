@@ -23,6 +23,7 @@ from ..errors import ConvergenceError, InputError
 from ..geometry import closest_on_segments
 from ..mesh import Mesh
 from ..proximity import SurfaceQuery
+from ._sheet_rest import NormalRest, normal_rest, strain_rows
 from ._sheet_terms import (
     _cauchy_energy,
     _cauchy_weight,
@@ -369,12 +370,16 @@ class SheetModel:
             q = self.cad_query.closest(p)
             nrm = self.cad_normals[q.faces]
             cp = p - np.einsum("ij,ij->i", p - q.points, nrm)[:, None] * nrm
-            F = np.einsum("maj,mak->mjk", cp[self.scan.faces], self.G)
-            _, S = _polar_2(F)
-            r = np.stack([S[:, 0, 0] - 1.0, S[:, 1, 1] - 1.0, _SQRT2 * S[:, 0, 1]], axis=1)
-            r[~self.tri_ok] = 0.0
-            self._cad_strain = r
+            self._cad_strain = strain_rows(self.G, self.scan.faces, cp, self.tri_ok)
         return self._cad_strain
+
+    def normal_rest(self, degree: int, weight: Optional[float] = None) -> NormalRest:
+        """The rest strain of an elastic free state (:func:`._sheet_rest.normal_rest`), cached per arguments."""
+        cache = self.__dict__.setdefault("_normal_rest", {})
+        key = (int(degree), None if weight is None else float(weight))
+        if key not in cache:
+            cache[key] = normal_rest(self, key[0], key[1])
+        return cache[key]
 
     def strain_space(self, degree: int) -> np.ndarray:
         """Polynomial membrane strain fields (m, 3, q), orthonormal for ``sum_t A_t <., .>``.
@@ -409,7 +414,7 @@ class SheetModel:
         psi[~self.tri_ok] = 0.0
         _, sv, vt = np.linalg.svd((np.sqrt(w)[:, None, None] * psi).reshape(-1, psi.shape[2]), full_matrices=False)
         keep = sv > 1e-8 * sv[0]
-        cache[degree] = np.einsum("mrq,qk->mrk", psi, vt[keep].T / sv[keep])
+        cache[degree] = (psi.reshape(-1, psi.shape[2]) @ (vt[keep].T / sv[keep])).reshape(len(w), 3, -1)
         return cache[degree]
 
     def _strain_rows(self, st: _State, fx: Optional[_Fixed] = None) -> tuple[np.ndarray, np.ndarray]:

@@ -349,9 +349,9 @@ class _Fixed:
     w: np.ndarray  # (n,) robust weights of the surface term
     s: float  # robust scale of the surface term (ring-averaged residuals), mm
     sb: float  # robust scale of the boundary term, mm
-    # rest_metric="cad": degree of the polynomial strain field that is free (the membrane counts only
+    # rest_metric="smooth": degree of the polynomial strain field that is free (the membrane counts only
     # the strain that such a field does not explain, see SheetModel.strain_space); None: the scan's metric.
     strain_degree: Optional[int] = None
-    # rest_metric="cad": (m, 3) rest strain rows (e11, e22, sqrt2 e12) of the scan's triangles projected on the CAD.
+    # rest_metric "auto"/"normal"/"cad": (m, 3) rest strain rows (e11, e22, sqrt2 e12) of the scan's triangles.
     strain0: Optional[np.ndarray] = None
     strain_release: float = 1.0  # fraction of the polynomial strain field's membrane cost released (1: free)

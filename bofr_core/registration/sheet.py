@@ -24,7 +24,10 @@ from ._sheet_model import SheetModel
 from ._sheet_terms import _cauchy_weight, _Data, _Fixed, _gm_weight, _State
 from .base import Parameter, RegistrationOutput
 
-__all__ = ["BOUNDARY", "STIFFNESS", "SheetField", "SheetRegistrar"]
+__all__ = ["BOUNDARY", "REST_METRICS", "STIFFNESS", "SheetField", "SheetRegistrar"]
+
+#: Membrane rest metrics of :class:`SheetRegistrar` (``rest_metric``).
+REST_METRICS = ("scan", "auto", "normal", "cad", "smooth")
 
 # Bounds measured on the virtual cases (docs/registration-sheet.md): below a
 # few 1e3 the boundary term pulls contour zones and holes in; above 1e5 the
@@ -110,20 +113,27 @@ class SheetRegistrar:
         Weight function of the surface term: ``"cauchy"`` (default) or the
         redescending ``"geman-mcclure"``. The boundary term is always Cauchy.
     rest_metric : str
-        Membrane rest metric (issue 10 item 4; experimental, measured in
-        docs/registration-sheet.md, neither meets its target, so the default
-        stays ``"scan"``). ``"scan"``: the free-state scan's own metric (a
-        free state that carries membrane strain relative to the nominal keeps
-        it). ``"cad"``: the scan's triangles measured on their projections on
-        the planes of their closest CAD triangles (right if the free state is
-        the nominal moved along its normals, wrong for an isometric sag).
-        ``"smooth"``: strain fields whose components are polynomials of
-        degree ``strain_degree`` cost only ``1 - strain_release`` of their
-        membrane energy (only the contour term then sets them).
+        Membrane rest metric (issue 10 item 4; docs/registration-sheet.md,
+        "Elastic free states"). ``"auto"`` (default): the weight
+        :func:`._sheet_rest.curved_weight` of the nominal's double curvature
+        (or ``rest_weight``) blends ``"scan"`` (developable nominal: the free
+        state is an isometric bending, bit for bit) and ``"normal"`` (doubly
+        curved). ``"scan"``: the scan's own metric. ``"normal"``: the free
+        state is the nominal moved along its normals with its outer contour in
+        place; the rest strain is a smooth, robust fit of the scan moved back
+        by its smooth sag, so dents keep the scan's metric (:mod:`._sheet_rest`).
+        Measured and not used: ``"cad"`` (projection on the closest CAD
+        triangles' planes), ``"smooth"`` (polynomial strain fields of
+        ``strain_degree`` cost ``1 - strain_release`` of their energy).
     strain_degree : int
         Degree of the released strain fields (``rest_metric="smooth"``).
     strain_release : float
         Fraction in (0, 1] of the released fields' membrane cost taken off.
+    rest_degree : int
+        Degree of the robust polynomial fit of the rest strain (``"auto"``, ``"normal"``).
+    rest_weight : float or None
+        Weight in [0, 1] of the nominal metric (``"auto"``, ``"normal"``);
+        None: from the nominal's double curvature (``"auto"``), 1 (``"normal"``).
     """
 
     parameters: tuple[Parameter, ...] = (STIFFNESS, BOUNDARY)
@@ -147,9 +157,11 @@ class SheetRegistrar:
         smooth_spacings: float = 8.0,
         surface_factor: float = 2.0,
         robust: str = "cauchy",
-        rest_metric: str = "scan",
+        rest_metric: str = "auto",
         strain_degree: int = 2,
         strain_release: float = 1.0,
+        rest_degree: int = 4,
+        rest_weight: Optional[float] = None,
     ) -> None:
         if not (np.isfinite(noise) and noise > 0):
             raise InputError(f"sheet registrar: noise must be a positive number of mm, got {noise!r}")
@@ -171,9 +183,14 @@ class SheetRegistrar:
         if robust not in ("cauchy", "geman-mcclure"):
             raise InputError(f"sheet registrar: robust must be 'cauchy' or 'geman-mcclure', got {robust!r}")
         self.robust = robust
-        if rest_metric not in ("scan", "cad", "smooth"):
-            raise InputError(f"sheet registrar: rest_metric must be 'scan', 'cad' or 'smooth', got {rest_metric!r}")
+        if rest_metric not in REST_METRICS:
+            raise InputError(f"sheet registrar: rest_metric must be one of {', '.join(map(repr, REST_METRICS))}, "
+                             f"got {rest_metric!r}")
         self.rest_metric = rest_metric
+        self.rest_degree = int(rest_degree)
+        if rest_weight is not None and not (isinstance(rest_weight, (int, float)) and 0.0 <= rest_weight <= 1.0):
+            raise InputError(f"sheet registrar: rest_weight must be in [0, 1] or None, got {rest_weight!r}")
+        self.rest_weight = None if rest_weight is None else float(rest_weight)
         self.strain_degree = int(strain_degree)
         if not (0.0 < strain_release <= 1.0):
             raise InputError(f"sheet registrar: strain_release must be in (0, 1], got {strain_release!r}")
@@ -204,9 +221,21 @@ class SheetRegistrar:
         model = SheetModel(scan, cad, cad_query, bending_length=self.bending_length,
                            bending_spacings=self.bending_spacings, smooth_radius=self.smooth_radius,
                            smooth_spacings=self.smooth_spacings, isotropic_damping=self._iso_damping)
+        if self.rest_metric in ("auto", "normal"):
+            model.normal_rest(self.rest_degree, self._rest_weight())  # once here, not in every worker
         self.scan, self.cad, self.cad_query = scan, cad, cad_query
         self._rest_query = _RestQuery(scan.vertices, scan.faces)
         self._model = model
+
+    def _rest_weight(self) -> Optional[float]:
+        """Weight of the nominal metric: None (from the nominal's double curvature) for ``"auto"``."""
+        return 1.0 if self.rest_metric == "normal" and self.rest_weight is None else self.rest_weight
+
+    @property
+    def strain_reference(self) -> Optional[np.ndarray]:
+        """The rest shape (n, 3) the membrane assumes (strain is measured against it), None: the scan itself."""
+        on = self.rest_metric in ("auto", "normal")
+        return self._prepared_model().normal_rest(self.rest_degree, self._rest_weight()).vertices if on else None
 
     @property
     def bending_length_mm(self) -> float:
@@ -270,6 +299,8 @@ class SheetRegistrar:
             s, sb = min(s, prev.s), min(sb, prev.sb)
         deg = self.strain_degree if self.rest_metric == "smooth" else None
         e0 = model.cad_strain() if self.rest_metric == "cad" else None
+        if self.rest_metric in ("auto", "normal"):
+            e0 = model.normal_rest(self.rest_degree, self._rest_weight()).strain  # None on a developable nominal
         return _Fixed(mu, beta, model.smooth_target(st.x), self._w(rbar, s), s, sb, deg, e0, self.strain_release)
 
     def register(self, params: dict[str, float], *, progress: Optional[ProgressCallback] = None,
@@ -406,7 +437,15 @@ class SheetRegistrar:
             downweighted_surface_fraction=float(np.mean(fx.w < 0.2)),
             downweighted_boundary_fraction=float(np.mean(adb > 2.0 * fx.sb)) if adb.size else 0.0,
             iterations=it, factorisations=n_factor, linear_solves=n_factor, last_move_mm=last_move, seconds=seconds,
+            rest_metric=self._rest_info(),
         )
+
+    def _rest_info(self) -> dict[str, Any]:
+        """Which membrane rest metric was used (and for ``"auto"``/``"normal"`` how it was obtained)."""
+        out: dict[str, Any] = dict(kind=self.rest_metric)
+        if self.rest_metric in ("auto", "normal"):
+            out.update(self._model.normal_rest(self.rest_degree, self._rest_weight()).summary())
+        return out
 
     def _make_field(self, x: np.ndarray, R: np.ndarray) -> "SheetField":
         """Displacement field of the registration ``x`` (n, 3) with triangle rotations ``R`` (m, 3, 2)."""

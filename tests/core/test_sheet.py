@@ -348,7 +348,121 @@ def test_cad_rest_metric_removes_a_uniform_membrane_strain(rest_metric: str, wor
     assert worst_um[0] <= err <= worst_um[1], err
 
 
-@pytest.mark.parametrize("bad", [dict(rest_metric="nominal"), dict(strain_release=0.0), dict(strain_release=1.5)])
+@pytest.mark.parametrize("bad", [dict(rest_metric="nominal"), dict(strain_release=0.0), dict(strain_release=1.5),
+                                 dict(rest_weight=1.5)])
 def test_bad_rest_metric_options(bad: dict) -> None:
     with pytest.raises(InputError, match="sheet registrar"):
         SheetRegistrar(**bad)
+
+
+# ---------------------------------------------------------------- elastic free states (rest_metric="auto")
+CAP_R = 200.0
+
+
+def _cap_grid(k: int) -> tuple[np.ndarray, np.ndarray]:
+    g = np.linspace(-30.0, 30.0, k)
+    u, v = np.meshgrid(g, g)
+    uv = np.c_[u.ravel(), v.ravel()]
+    return uv, triangle.triangulate(dict(vertices=uv))["triangles"]
+
+
+def _on_cap(uv: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Points of the sphere cap (radius CAP_R, tangent to z = 0 at the origin) moved ``offset`` along its normal."""
+    centre = np.array([0.0, 0.0, CAP_R])
+    p = np.c_[uv, CAP_R - np.sqrt(CAP_R ** 2 - (uv ** 2).sum(axis=1))]
+    return p + offset[:, None] * (p - centre) / CAP_R
+
+
+class ElasticCap:
+    """A 60 x 60 mm cap of a sphere (R 200 mm) whose free state is an elastic normal sag.
+
+    CAD: a 31 x 31 grid on the sphere; manufactured part: a 21 x 21 grid with
+    a 0.3 mm cos^2 bump (radius 10 mm) along the normal; free state: that part
+    moved along the normals by ``-0.3 sin sin`` (zero on the contour, membrane
+    strain up to 1.5e-3), rigidly best-fitted to the truth as a pre-alignment
+    would (so it sits ~0.1 mm off its true position along the normal).
+    """
+
+    def __init__(self) -> None:
+        uvc, fc = _cap_grid(31)
+        self.cad = Mesh(_on_cap(uvc, np.zeros(len(uvc))), fc)
+        uv, f = _cap_grid(21)
+        sag = -0.3 * np.sin(np.pi * (uv[:, 0] + 30.0) / 60.0) * np.sin(np.pi * (uv[:, 1] + 30.0) / 60.0)
+        r = np.linalg.norm(uv - [8.0, -5.0], axis=1)
+        bump = np.where(r < 10.0, 0.3 * np.cos(np.pi * r / 20.0) ** 2, 0.0)
+        self.truth = _on_cap(uv, bump)
+        self.scan = Mesh(_kabsch(_on_cap(uv, bump + sag), self.truth), f)
+        self.peak = int(np.argmin(r))
+        self.cq = SurfaceQuery(self.cad)
+
+    def register(self, **kw) -> tuple[np.ndarray, dict, float, float]:
+        """Registered vertices, the rest-metric info, worst vertex error (um) and the bump's height (um)."""
+        reg = SheetRegistrar(**kw)
+        reg.prepare(self.scan, self.cad, self.cq)
+        out = reg.register(DEFAULT)
+        err = 1e3 * np.linalg.norm(out.vertices - self.truth, axis=1).max()
+        top = out.vertices[[self.peak]]
+        height = 1e3 * np.linalg.norm(top - self.cq.closest(top).points, axis=1)[0]
+        return out.vertices, out.info["rest_metric"], float(err), float(height)
+
+
+@pytest.fixture(scope="module")
+def cap() -> ElasticCap:
+    return ElasticCap()
+
+
+def test_auto_rest_metric_undoes_an_elastic_sag_and_keeps_the_bump(cap: ElasticCap) -> None:
+    # The scan's metric keeps the sag's membrane strain (worst vertex ~116 um off) and the stiff
+    # membrane reshapes the bump (~176 of 300 um left); the nominal metric of the normal sag,
+    # smooth and gauged on the contour, undoes the strain and leaves the bump alone (measured
+    # 15 um and 278 um; ideal, with the truth's metric: 15 um and 281 um).
+    _, info_scan, err_scan, h_scan = cap.register(rest_metric="scan")
+    x, info, err, h = cap.register()
+    assert info_scan == {"kind": "scan"}
+    assert info["kind"] == "auto" and info["weight"] == 1.0 and info["curvedness"] > 0.3
+    assert err_scan > 60.0 and h_scan < 230.0
+    assert err < 25.0, err
+    assert abs(h - 300.0) < 35.0, h
+    again, _, _, _ = cap.register()  # deterministic: a fresh registrar gives the same bits
+    assert np.array_equal(again, x)
+
+
+def test_strain_reference_is_the_nominal_rest_shape(cap: ElasticCap, registrar: SheetRegistrar) -> None:
+    # What the search measures strain against (search/_nomad.py): the scan moved back by its smooth
+    # sag, whose edge lengths are the truth's (median per-vertex strain to the truth 4e-5; 5e-4 from
+    # the scan's own lengths, the sag's strain).
+    from bofr_core.criteria import per_vertex_strain
+
+    reg = SheetRegistrar()
+    reg.prepare(cap.scan, cap.cad, cap.cq)
+    ref = reg.strain_reference
+    assert ref is not None and ref.shape == cap.scan.vertices.shape
+    own = np.median(per_vertex_strain(cap.scan, cap.scan.vertices, cap.truth))
+    assert np.median(per_vertex_strain(cap.scan, ref, cap.truth)) < 0.15 * own
+    assert registrar.strain_reference is None  # flat nominal: the scan itself
+    assert SheetRegistrar(rest_metric="cad").strain_reference is None
+
+
+def test_auto_rest_metric_weight_follows_the_nominal(cap: ElasticCap) -> None:
+    # The gauge moved the scan back by about the mean sag (-0.3 * (2/pi)^2 ~ -0.12 mm) along the normal.
+    _, info, _, _ = cap.register(rest_weight=0.5)
+    assert info["weight"] == 0.5 and 0.08 < abs(info["gauge_mm"]) < 0.14
+    _, info, err, _ = cap.register(rest_weight=0.0)
+    _, _, err_scan, _ = cap.register(rest_metric="scan")
+    assert info["weight"] == 0.0 and err == err_scan
+
+
+def test_auto_rest_metric_is_the_scan_metric_on_a_developable_nominal(panel: Panel, cold) -> None:
+    # Flat and cylindrical nominals: the free state is an isometric bending, the scan's metric is kept bit for bit.
+    from bofr_core.registration._sheet_rest import CURVED_LOW, curvedness
+
+    assert cold.info["rest_metric"]["weight"] == 0.0
+    reg = SheetRegistrar(rest_metric="scan")
+    reg.prepare(panel.scan, panel.cad, panel.cq)
+    assert np.array_equal(reg.register(DEFAULT).vertices, cold.vertices)
+    uv, f = _cap_grid(21)
+    t = uv[:, 0] / 150.0  # a cylinder R 150 mm, axis along y
+    cylinder = Mesh(np.c_[150.0 * np.sin(t), uv[:, 1], 150.0 * (1.0 - np.cos(t))], f)
+    assert curvedness(panel.cad) == 0.0
+    assert curvedness(cylinder) < 0.1 * CURVED_LOW
+    assert curvedness(Mesh(_on_cap(uv, np.zeros(len(uv))), f)) == pytest.approx(85.0 / CAP_R, rel=0.05)
