@@ -18,6 +18,7 @@ Usage::
 
     python benchmarks/step_vs_mesh.py                      # A1, B, D
     python benchmarks/step_vs_mesh.py --cases B --evals 20
+    python benchmarks/step_vs_mesh.py --mesh-chord-tol 0.005  # mesh CAD's arcs as close as the STEP's facets
 
 Writes ``benchmarks/results/step_vs_mesh.json`` and ``.md`` and prints the table.
 """
@@ -150,8 +151,14 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--cad-chord-tol", type=float, default=None,
                     help="the STEP's chordal tolerance, mm (default: the inspection's, 5 um)")
+    ap.add_argument("--mesh-chord-tol", type=float, default=None,
+                    help="chord-to-arc deviation of the virtual case's curved contour edges, mm (default: "
+                         "bofr_core.synthetic's CHORD_TOL_MM, 20 um): the mesh CAD's own error on arcs")
     ap.add_argument("--out", default=str(RESULTS / "step_vs_mesh"), help="output path stem (.json and .md)")
     a = ap.parse_args()
+    if a.mesh_chord_tol is not None:  # read at call time by the outline's arcs (scan, truth and cad.ply alike)
+        import bofr_core.synthetic.contour as contour
+        contour.CHORD_TOL_MM = a.mesh_chord_tol
     cpu = cpu_model()
     print(f"CPU: {cpu}, {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}", flush=True)
     rows = []
