@@ -4,7 +4,9 @@
 The BOFR objectives, exactly as the paper defines them:
 
 * :func:`hausdorff` -- two-way vertex-to-triangle Hausdorff distance REG <-> CAD
-  (Eq. 1-2), with exact point-to-triangle distances in both directions.
+  (Eq. 1-2), with exact point-to-triangle distances in both directions; the
+  CAD -> REG direction over the CAD the scan covers (not beyond the rims of
+  occlusions and exclusions: :mod:`bofr_core.measure.coverage`).
 * :func:`stretch` -- BOFR-1's stretch (Eq. 3-4): per vertex, the absolute change
   of the mean length of its edges, SCAN -> REG; the norm over vertices.
 * :func:`strain` -- BOFR-2's strain (Eq. 5-6): per vertex, the largest relative
@@ -29,6 +31,7 @@ from typing import Optional
 
 import numpy as np
 
+from .measure.coverage import Coverage, cad_coverage
 from .measure.outliers import generalized_esd
 from .mesh import Mesh
 from .proximity import SurfaceQuery
@@ -48,11 +51,16 @@ class HausdorffResult:
     forward : float
         ``h(RV, CT)``: largest distance of a REG vertex to the CAD triangles (Eq. 1).
     backward : float
-        ``h(CV, RT)``: largest distance of a CAD vertex to the REG triangles.
+        ``h(CV, RT)``: largest distance of a covered CAD vertex to the REG triangles.
     reg_to_cad : ndarray, shape (n_reg,)
         Distance of every REG vertex to the CAD surface, mm.
     cad_to_reg : ndarray, shape (n_cad,)
-        Distance of every CAD vertex to the REG surface, mm.
+        Distance of every CAD vertex to the REG surface, mm (covered or not).
+    covered : ndarray of bool, shape (n_cad,), optional
+        CAD vertices the scan covers (:func:`bofr_core.measure.coverage.cad_coverage`);
+        None: all.
+    coverage : float
+        Covered share of the CAD's area.
     """
 
     value: float
@@ -60,6 +68,13 @@ class HausdorffResult:
     backward: float
     reg_to_cad: np.ndarray
     cad_to_reg: np.ndarray
+    covered: Optional[np.ndarray] = None
+    coverage: float = 1.0
+
+    @property
+    def covered_cad_to_reg(self) -> np.ndarray:
+        """``cad_to_reg`` of the covered CAD vertices (the array itself when all are)."""
+        return self.cad_to_reg if self.covered is None else self.cad_to_reg[self.covered]
 
 
 def hausdorff(
@@ -68,8 +83,10 @@ def hausdorff(
     *,
     reg_vertices: Optional[np.ndarray] = None,
     cad_query: Optional[SurfaceQuery] = None,
+    noise: float = DEFAULT_NOISE_MM,
+    covered_only: bool = True,
 ) -> HausdorffResult:
-    """Two-way vertex-to-triangle Hausdorff distance (paper Eq. 1-2).
+    """Two-way vertex-to-triangle Hausdorff distance (paper Eq. 1-2), CAD -> REG over the covered CAD.
 
     Parameters
     ----------
@@ -82,17 +99,37 @@ def hausdorff(
         inside a parameter search).
     cad_query : SurfaceQuery, optional
         A prebuilt query on the CAD, reused across calls.
+    noise : float
+        Scanner noise, mm: a CAD vertex within a few noise levels of REG is covered.
+    covered_only : bool
+        Measure CAD -> REG over the covered CAD vertices only (default); False:
+        over every CAD vertex, the paper's Eq. 1-2 as written.
 
     Returns
     -------
     HausdorffResult
+
+    Notes
+    -----
+    The CAD under an occluded or excluded patch of the scan has no scan to be
+    measured against: its distance to REG is the patch's size, not a
+    deviation of the part. A scan without cuts in its boundary (every
+    boundary edge the part's own edge) covers every CAD vertex, and the value
+    is Eq. 2's (docs/measure.md, "Coverage").
     """
     rv = reg.vertices if reg_vertices is None else np.asarray(reg_vertices, dtype=np.float64)
     cq = cad_query if cad_query is not None else SurfaceQuery(cad)
     fwd = cq.closest(rv).distance
-    bwd = SurfaceQuery(reg, vertices=rv).closest(cad.vertices).distance
-    f, b = float(fwd.max()), float(bwd.max())
-    return HausdorffResult(max(f, b), f, b, fwd, bwd)
+    back = SurfaceQuery(reg, vertices=rv).closest(cad.vertices)
+    bwd = back.distance
+    cov = (cad_coverage(reg, cad, back, vertices=rv, noise=noise) if covered_only
+           else Coverage.full(cad.n_vertices))
+    if cov.covered.all():
+        f, b = float(fwd.max()), float(bwd.max())
+        return HausdorffResult(max(f, b), f, b, fwd, bwd)
+    f = float(fwd.max())
+    b = float(bwd[cov.covered].max()) if cov.covered.any() else 0.0
+    return HausdorffResult(max(f, b), f, b, fwd, bwd, cov.covered, cov.fraction)
 
 
 def _vertex_norm(delta: np.ndarray) -> float:
@@ -225,6 +262,11 @@ class Criteria:
         Per-vertex distance REG -> CAD surface, mm.
     vertex_strain : ndarray, shape (n,)
         Per-vertex strain (Eq. 5).
+    coverage : float
+        Share of the CAD's area the scan covers (the CAD -> REG distances
+        of the Hausdorff distance and the fit are taken there only).
+    cad_covered : ndarray of bool, shape (n_cad,), optional
+        The covered CAD vertices; None: all.
     """
 
     hausdorff: float
@@ -234,11 +276,13 @@ class Criteria:
     reg_to_cad: np.ndarray
     vertex_strain: np.ndarray
     fit: float = float("nan")
+    coverage: float = 1.0
+    cad_covered: Optional[np.ndarray] = None
 
     def scalars(self) -> dict[str, float]:
-        """The five scalars as a JSON-ready dict."""
+        """The five scalars and the CAD coverage as a JSON-ready dict."""
         return {"hausdorff": self.hausdorff, "strain": self.strain, "stretch": self.stretch, "qos": self.qos,
-                "fit": self.fit}
+                "fit": self.fit, "coverage": self.coverage}
 
 
 def evaluate(
@@ -260,11 +304,11 @@ def evaluate(
     cad : Mesh
         Nominal CAD mesh.
     noise : float
-        QoS threshold, mm.
+        QoS threshold and the scanner noise of the coverage, mm.
     cad_query : SurfaceQuery, optional
         Prebuilt CAD query to reuse.
     """
-    h = hausdorff(scan, cad, reg_vertices=reg_vertices, cad_query=cad_query)
+    h = hausdorff(scan, cad, reg_vertices=reg_vertices, cad_query=cad_query, noise=noise)
     vs = per_vertex_strain(scan, scan.vertices, reg_vertices)
     return Criteria(
         hausdorff=h.value,
@@ -273,5 +317,7 @@ def evaluate(
         qos=qos(h.reg_to_cad, noise),
         reg_to_cad=h.reg_to_cad,
         vertex_strain=vs,
-        fit=robust_fit(h.reg_to_cad, h.cad_to_reg),
+        fit=robust_fit(h.reg_to_cad, h.covered_cad_to_reg),
+        coverage=h.coverage,
+        cad_covered=h.covered,
     )

@@ -118,6 +118,10 @@ def inspection_warnings(insp: "Inspection") -> list[str]:
         if far:
             out.append(f"{far} vertices of the part are more than {iso.thresholds['outline_mm']:g} mm from the CAD "
                        "after registration: flagged, not excluded; check them (a fixture, a clamp or a gross defect)")
+    cov = float(getattr(insp.criteria, "coverage", 1.0))
+    if cov < 1.0:  # bofr_core.measure.coverage
+        out.append(f"the scan covers {100 * cov:.1f} % of the CAD's area (occlusions, excluded vertices): the "
+                   "Hausdorff distance and the fit measure the CAD -> scan direction there only")
     out += convergence_warnings(insp.search)
     return out
 

@@ -6,8 +6,7 @@ isometric views, tolerance-banded diverging scale), the strain map and the
 defect regions with callouts are rendered offscreen with pyvista (one reused
 ``Plotter(off_screen=True)``; with no X display VTK renders through EGL, or
 OSMesa); the Pareto front and the deviation histogram are drawn with
-matplotlib's Agg canvas (``matplotlib.figure.Figure``, never ``pyplot``, so a
-GUI's pyplot backend is not touched).
+matplotlib (:mod:`bofr_report.plots`, re-exported here).
 
 The deviation scale
 -------------------
@@ -16,15 +15,18 @@ with too (``fill_lookup_table``): by default the tolerance preset, eight
 bands of ``tol / 4`` over ``[-tol, +tol]``, green inside the zone
 ``+-tol / 2``; or the scale the inspection's settings ask for (``--scale``,
 ``--scale-range``, ``--scale-step``). The scan's outer edge is drawn as a
-thick line coloured by the in-plane contour deviation on the same scale, the
-CAD contour as a thin black line; probes are numbered callouts, section
-planes dark lines named at their start.
+thick line coloured by the in-plane contour deviation on the same scale
+(grey where it is an occlusion's or exclusion's rim: not measured), the CAD
+contour as a thin black line; probes are numbered callouts, section planes
+dark lines named at their start. The scan vertices the inspection left out
+(clutter, and those excluded by hand) are drawn in the scale's *excluded*
+grey on every map, where the GUI shows them (placed by the rigid alignment),
+with a legend entry ``excluded (N vertices)``.
 """
 from __future__ import annotations
 
 import ctypes.util
 import io
-import math
 import os
 from contextlib import contextmanager
 from typing import Any, Iterator, Optional
@@ -34,13 +36,14 @@ import numpy as np
 from bofr_core.measure.annotations import Annotations, resolve
 from bofr_core.measure.colour_scale import ColourScale, fill_lookup_table
 
+from .plots import ZONE_GREEN, _fig_png, _figure, histogram_png, pareto_png  # noqa: F401 (re-exported)
+
 IMAGE_KEYS = ("deviation_top", "deviation_iso", "histogram", "strain", "defects", "pareto")
 """The images :func:`render_images` always returns, in report order (then
 ``section_0``, ``section_1``... for the requested cross-sections)."""
 PROBE_COLOR = "#202020"
 SECTION_COLOR = "#3d2b1f"
 
-ZONE_GREEN = "#2b9e3e"
 REGION_IN_COLOR = "#ffa726"
 REGION_OUT_COLOR = "#d62728"
 SURFACE_GREY = "#d9d9d9"
@@ -191,6 +194,32 @@ def _segments_poly(segments: np.ndarray) -> Any:
     return pv.PolyData(np.asarray(segments, dtype=np.float64).reshape(-1, 3), lines=lines)
 
 
+def excluded_mesh(insp: Any) -> tuple[Optional[Any], int]:
+    """The scan vertices the inspection left out, as the GUI draws them: the
+    faces they touch (a surface) and those on no face (points), at the input
+    scan's positions after the rigid alignment; and how many (None, 0 without)."""
+    import pyvista as pv
+
+    from bofr_core.scan_part import registered_output
+
+    iso = getattr(insp, "isolation", None)
+    if iso is None or not iso.n_excluded or getattr(insp, "input_scan", None) is None:
+        return None, 0
+    mesh, _ = registered_output(insp, {})
+    out = np.asarray(iso.excluded, dtype=bool)
+    f = np.asarray(mesh.faces, dtype=np.int64)
+    touched = out[f].any(axis=1) if len(f) else np.zeros(0, dtype=bool)
+    on_face = np.zeros(len(out), dtype=bool)
+    on_face[f[touched].ravel()] = True
+    loose = np.flatnonzero(out & ~on_face)
+    cells = {}
+    if touched.any():
+        cells["faces"] = np.c_[np.full(int(touched.sum()), 3), f[touched]].ravel()
+    if loose.size:
+        cells["verts"] = np.c_[np.ones(len(loose), dtype=np.int64), loose].ravel()
+    return pv.PolyData(np.asarray(mesh.vertices, dtype=np.float64), **cells), int(out.sum())
+
+
 def probe_labels(probes: list[dict[str, Any]]) -> tuple[np.ndarray, list[str]]:
     """Callout anchors (the snapped points) and texts ``1 +0.012`` of the probes, numbered from 1."""
     pts = np.array([p["snapped"] for p in probes], dtype=np.float64).reshape(-1, 3)
@@ -236,7 +265,12 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
         pts = reg.vertices[cv]
         lines = np.r_[len(cv) + 1, np.arange(len(cv)), 0]
         edge = pv.PolyData(pts, lines=lines)
-        edge.point_data["contour_deviation"] = np.asarray(df.contour_deviation, dtype=np.float64)
+        cdev = np.asarray(df.contour_deviation, dtype=np.float64).copy()
+        measured = getattr(df, "contour_measured", None)
+        if measured is not None:
+            cdev[~np.asarray(measured, dtype=bool)] = np.nan  # an occlusion's rim: the excluded grey
+        edge.point_data["contour_deviation"] = cdev
+    excluded, n_excluded = excluded_mesh(insp)
     axis = _top_axis(cad.vertices)
     fit_pts = np.vstack([reg.vertices, cad.vertices])
     # Lift the edge lines a hair towards the viewer (both views look from the
@@ -251,7 +285,8 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
     traces = [(sec.name, _segments_poly(sec.cad_segments + 2.0 * lift),
                sec.cad_points[sec.s.size // 20] + 2.0 * lift) for sec in ann.sections if sec.s.size]
     scale = ann.scale
-    common = dict(cmap=deviation_lut(scale), clim=(scale.low, scale.high), lighting=False)
+    grey = tuple(c / 255.0 for c in scale.excluded)
+    common = dict(cmap=deviation_lut(scale), clim=(scale.low, scale.high), lighting=False, nan_color=grey)
     bar = _scalar_bar("Deviation (mm)", scale.label_format(), scale.label_count())
     out: dict[str, bytes] = {}
     with _headless_gl():
@@ -271,8 +306,15 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
             finally:
                 pl.suppress_rendering = True
 
+        def add_excluded() -> None:
+            if excluded is not None:
+                pl.add_mesh(excluded, color=grey, point_size=4, lighting=False, name="excluded")
+                pl.add_legend([[f"excluded ({n_excluded} vertices)", grey]], bcolor="white", border=True,
+                              size=(0.24, 0.05), loc="lower left", face="rectangle")
+
         def base_deviation() -> None:
             pl.add_mesh(surf, scalars="deviation", scalar_bar_args=bar, **common)
+            add_excluded()
             if edge is not None:
                 pl.add_mesh(edge, scalars="contour_deviation", line_width=7, show_scalar_bar=False, **common)
             if outline.n_points:
@@ -291,7 +333,8 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
             _label(pl, np.array([h.nominal_center for h in sel]).reshape(-1, 3), [h.name for h in sel], color)
         if len(df.contours) > 1:
             for ok, color in ((True, PASS_COLOR), (False, FAIL_COLOR)):
-                sel = [z for z in df.contours if bool(z.passed) == ok and len(z.scan_vertices)]
+                sel = [z for z in df.contours if bool(z.passed) == ok and len(z.scan_vertices)
+                       and getattr(z, "status", "") != "not measured"]
                 pts = np.array([reg.vertices[z.scan_vertices[len(z.scan_vertices) // 2]] for z in sel]).reshape(-1, 3)
                 _label(pl, pts, [z.name for z in sel], color, font=26)
         _set_top_view(pl, axis, fit_pts, bar_fraction=0.24)
@@ -312,6 +355,7 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
             hi = float(finite.max()) if finite.size and finite.max() > 0 else 1e-6
         pl.add_mesh(surf, scalars="strain", cmap="viridis", clim=(0.0, hi), above_color="#ff00ff", lighting=False,
                     scalar_bar_args=_scalar_bar("Strain (-)", "%.1e", 6, scale=1.5))
+        add_excluded()
         if outline.n_points:
             pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
         _set_top_view(pl, axis, fit_pts, bar_fraction=0.27)
@@ -331,6 +375,7 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
 
         pl.add_mesh(defects_mesh, scalars="region_class", cmap=ListedColormap([SURFACE_GREY, REGION_IN_COLOR,
                     REGION_OUT_COLOR]), clim=(-0.5, 2.5), show_scalar_bar=False, lighting=False)
+        add_excluded()
         if outline.n_points:
             pl.add_mesh(outline, color="black", line_width=1.5, lighting=False)
         shown = sorted(df.regions, key=lambda r: -abs(float(r.peak_deviation)))[:n_region_labels]
@@ -343,134 +388,6 @@ def render_3d(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, i
     finally:
         pl.close()
     return out
-
-
-# =========================================================================== matplotlib
-def _figure(w: float, h: float) -> tuple[Any, Any]:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(w, h), dpi=160)
-    FigureCanvasAgg(fig)
-    return fig, fig.add_subplot(1, 1, 1)
-
-
-def _fig_png(fig: Any) -> bytes:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=160, bbox_inches="tight", pad_inches=0.05,
-                metadata={"Software": None})
-    return buf.getvalue()
-
-
-def pareto_png(insp: Any) -> bytes:
-    """The search's objective space: every evaluation coloured by QoS, the
-    front as a line, the selected member ringed (PNG bytes)."""
-    from bofr_core.search import CRITERIA_RESOLUTION
-
-    from .tables import CRITERION_LABELS
-
-    sr = insp.search
-    ox, oy = sr.objectives
-    evs = sr.evaluations
-    fig, ax = _figure(6.4, 4.0)
-    ok = [e for e in evs if e.ok and e.feasible and math.isfinite(e.value(ox)) and math.isfinite(e.value(oy))]
-    infeasible = [e for e in evs if e.ok and not e.feasible]
-    n_failed = sum(1 for e in evs if not e.ok)
-    if ok:
-        x = np.array([e.value(ox) for e in ok])
-        y = np.array([e.value(oy) for e in ok])
-        q = np.array([e.qos for e in ok])
-        sc = ax.scatter(x, y, c=q, cmap="viridis", s=28, edgecolors="0.25", linewidths=0.4, zorder=3,
-                        label="evaluation")
-        cb = fig.colorbar(sc, ax=ax, pad=0.02)
-        cb.set_label("QoS (% of vertices beyond the noise)", fontsize=8)
-        cb.ax.tick_params(labelsize=7)
-    if infeasible:
-        ax.scatter([e.value(ox) for e in infeasible], [e.value(oy) for e in infeasible], marker="o",
-                   facecolors="none", edgecolors="0.55", s=28, zorder=2, label="infeasible (elastic limit)")
-    front = sorted((evs[i] for i in sr.pareto), key=lambda e: (e.value(ox), e.value(oy)))
-    if front:
-        ax.plot([e.value(ox) for e in front], [e.value(oy) for e in front], "-", color="#d62728", lw=1.4,
-                zorder=4, label=f"Pareto front ({len(front)})")
-    sel = evs[insp.selected]
-    if math.isfinite(sel.value(ox)) and math.isfinite(sel.value(oy)):
-        ax.scatter([sel.value(ox)], [sel.value(oy)], s=220, facecolors="none", edgecolors="black",
-                   linewidths=2.0, zorder=5, label=f"selected #{sel.index}")
-        ax.annotate(f"#{sel.index}", (sel.value(ox), sel.value(oy)), textcoords="offset points", xytext=(9, 7),
-                    fontsize=8, fontweight="bold")
-    for axis_name, values, setter in (
-        (ox, [e.value(ox) for e in ok], ax.set_xscale),
-        (oy, [e.value(oy) for e in ok], ax.set_yscale),
-    ):
-        v = np.asarray(values)
-        if v.size >= 2 and np.all(v > 0) and v.max() / v.min() > 30:
-            setter("log")
-        elif v.size:  # a span below the criterion's resolution is drawn as one value, not stretched
-            res = CRITERIA_RESOLUTION.get(axis_name, 0.0)
-            if v.max() - v.min() < res:
-                mid = 0.5 * (v.max() + v.min())
-                (ax.set_xlim if setter == ax.set_xscale else ax.set_ylim)(mid - 0.6 * res, mid + 0.6 * res)
-    ax.set_xlabel(CRITERION_LABELS.get(ox, ox), fontsize=9)
-    ax.set_ylabel(CRITERION_LABELS.get(oy, oy), fontsize=9)
-    ax.tick_params(labelsize=7.5)
-    ax.grid(True, lw=0.4, alpha=0.5)
-    title = f"{len(evs)} evaluations"
-    if n_failed:
-        title += f" ({n_failed} failed, not shown)"
-    ax.set_title(title, fontsize=9)
-    ax.legend(fontsize=7.5, loc="best", framealpha=0.9)
-    return _fig_png(fig)
-
-
-def histogram_png(insp: Any, scale: Optional[ColourScale] = None) -> bytes:
-    """Histogram of the signed surface deviation with the tolerance zone, bars
-    coloured on the maps' scale (PNG bytes)."""
-    scale = scale if scale is not None else resolve(insp).scale
-    dev = np.asarray(insp.defects.deviation, dtype=np.float64)
-    dev = dev[np.isfinite(dev)]
-    tol = float(insp.settings.tolerance)
-    half = 0.5 * tol
-    fig, ax = _figure(6.4, 4.0)
-    lines_shown = True
-    if dev.size:
-        lo, hi = float(dev.min()), float(dev.max())
-        if hi - lo < 1e-9:
-            lo, hi = lo - 1e-3, hi + 1e-3
-        edges = np.linspace(lo, hi, 61)
-        counts, _ = np.histogram(dev, bins=edges)
-        centers = 0.5 * (edges[:-1] + edges[1:])
-        ax.bar(centers, counts, width=np.diff(edges), color=scale.hex_colours(centers), edgecolor="0.3",
-               linewidth=0.3, align="center")
-        log_y = counts.max() > 0.6 * counts.sum()  # one bin holds most: show the tails too
-        if log_y:
-            ax.set_yscale("log")
-        reach = max(hi, -lo)
-        if reach < 0.25 * half:
-            # Far inside the zone: plot the data's own range (the zone lines
-            # would squash it into one bar) and say where the zone is.
-            span = 1.15 * reach
-            lines_shown = False
-        else:
-            span = max(reach, half) * 1.12
-        ax.set_xlim(-span, span)
-        s = f"n = {dev.size}\nmean {dev.mean():+.4f} mm\nstd {dev.std(ddof=1) if dev.size > 1 else 0.0:.4f} mm\n" \
-            f"min {lo:+.4f} mm\nmax {hi:+.4f} mm"
-        if not lines_shown:
-            s += f"\nall within 25 % of\nthe zone ±{half:.3f} mm"
-        ax.text(0.02, 0.97, s, transform=ax.transAxes, va="top", ha="left", fontsize=7.5, family="monospace",
-                bbox=dict(boxstyle="round", fc="white", ec="0.7"))
-    if lines_shown:
-        ax.axvspan(-half, half, color=ZONE_GREEN, alpha=0.10, lw=0)
-        for xv in (-half, half):
-            ax.axvline(xv, ls="--", color="black", lw=1.0)
-        ax.text(half, 1.0, f" +{half:.3f}", transform=ax.get_xaxis_transform(), fontsize=7.5, va="bottom")
-        ax.text(-half, 1.0, f"-{half:.3f} ", transform=ax.get_xaxis_transform(), fontsize=7.5, va="bottom",
-                ha="right")
-    ax.set_xlabel("Signed deviation (mm)", fontsize=9)
-    ax.set_ylabel("Vertices (log scale)" if dev.size and log_y else "Vertices", fontsize=9)
-    ax.tick_params(labelsize=7.5)
-    ax.grid(True, axis="y", lw=0.4, alpha=0.5)
-    return _fig_png(fig)
 
 
 def render_images(insp: Any, *, n_region_labels: int = 15, window_size: tuple[int, int] = WINDOW_3D,

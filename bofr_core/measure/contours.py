@@ -3,13 +3,15 @@
 
 Signed in-plane deviation of REG's outer boundary from the CAD outer contour,
 per zone: automatic zones between corners and line/arc changes, plus user
-zones (:class:`Zone`). Curved CAD contours are measured against circular arcs
-rather than the mesh's chords. See docs/measure.md.
+zones (:class:`Zone`, :mod:`.zones`). Curved CAD contours are measured against
+circular arcs rather than the mesh's chords. Samples on the rim of an
+occlusion or an exclusion (:mod:`.coverage`) are not measured. See
+docs/measure.md.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Iterable, Optional, Sequence, Union
+from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
@@ -17,142 +19,17 @@ from ..errors import InputError
 from ..geometry import nearest_segment, unit
 from ..mesh import Mesh
 from ._base import DEFAULT_TOLERANCE_MM, BoundaryModel, outer_loop
+from .coverage import ScanEdges, scan_edges
+from .zones import Zone, ZoneResult, ZoneSpec, measured_lengths, zone_stats
+from .zones import coerce_zone as _coerce_zone
+
+__all__ = ["STRAIGHT_ANGLE_DEG", "DEFAULT_CORNER_ANGLE_DEG", "Zone", "ZoneResult", "ZoneSpec", "ContourProfile",
+           "contour_corners", "contour_breaks", "measure_contour"]
 
 STRAIGHT_ANGLE_DEG = 2.0
 """Contour vertices turning less than this (degrees) lie on straight edges."""
 DEFAULT_CORNER_ANGLE_DEG = 30.0
 """Turning angle above which a CAD contour vertex is a corner (zone break), degrees."""
-
-
-@dataclass
-class Zone:
-    """A user-defined zone of the CAD outer contour.
-
-    Give exactly one of ``vertex_ids``, ``arc_interval`` or ``polyline``.
-
-    Attributes
-    ----------
-    name : str
-    vertex_ids : sequence of int, optional
-        CAD vertex indices on the outer contour; the zone is the contour
-        segments whose two ends are both listed.
-    arc_interval : (float, float), optional
-        Arc length interval ``(s0, s1)`` in mm along the CAD outer contour,
-        measured from :attr:`DefectReport.cad_contour` ``[0]`` (the contour
-        vertex with the smallest x, then y, then z) in the contour's direction;
-        ``s0 > s1`` wraps past the start. A segment belongs to the zone when its
-        midpoint does.
-    polyline : array_like, shape (k, 3) or (k, 2), optional
-        Points along the wanted stretch of contour (e.g. picked in the GUI); the
-        zone is the contour segments whose midpoints are within ``width`` of
-        the polyline.
-    width : float
-        Capture distance for ``polyline``, mm.
-    shape, center, radius, axis, source
-        Set on the *nominal* edge zones given to :func:`measure_contour`
-        (``nominal_zones``, e.g. one per B-rep edge): ``"line"``, ``"arc"`` or
-        ``"curve"``; an arc's exact centre (3,), radius (mm) and unit plane
-        normal (3,); where the zone came from (``"brep"``).
-    """
-
-    name: str
-    vertex_ids: Optional[Sequence[int]] = None
-    arc_interval: Optional[tuple[float, float]] = None
-    polyline: Optional[np.ndarray] = None
-    width: float = 1.0
-    shape: str = ""
-    center: Optional[np.ndarray] = None
-    radius: Optional[float] = None
-    axis: Optional[np.ndarray] = None
-    source: str = ""
-
-
-ZoneSpec = Union[Zone, tuple, dict]
-
-
-def _coerce_zone(z: ZoneSpec) -> Zone:
-    """A :class:`Zone` from a Zone, a ``(name, spec)`` tuple or a dict.
-
-    In a tuple, an integer array is ``vertex_ids``, two floats are an
-    ``arc_interval`` and a 2-D float array is a ``polyline``. A dict uses the
-    :class:`Zone` field names (``"arc"`` is accepted for ``arc_interval``).
-    """
-    if isinstance(z, Zone):
-        return z
-    if isinstance(z, dict):
-        d = dict(z)
-        if "arc" in d:
-            d["arc_interval"] = d.pop("arc")
-        try:
-            return Zone(**d)
-        except TypeError as exc:
-            raise InputError(f"contour zone {z!r}: {exc}") from exc
-    if isinstance(z, (tuple, list)) and len(z) == 2 and isinstance(z[0], str):
-        name, spec = z
-        a = np.asarray(spec)
-        if np.issubdtype(a.dtype, np.integer) and a.ndim == 1:
-            return Zone(name, vertex_ids=a.tolist())
-        if a.ndim == 1 and a.size == 2:
-            return Zone(name, arc_interval=(float(a[0]), float(a[1])))
-        if a.ndim == 2 and a.shape[1] in (2, 3):
-            return Zone(name, polyline=a.astype(np.float64))
-    raise InputError(
-        f"contour zone {z!r} is not understood: give Zone(name, vertex_ids=...|arc_interval=(s0, s1)|"
-        "polyline=points) or (name, spec)"
-    )
-
-
-@dataclass
-class ZoneResult:
-    """Contour profile statistics of one zone.
-
-    Attributes
-    ----------
-    name : str
-        ``"E1"``, ``"E2"``, ... for automatic zones (edges between corners,
-        numbered along the contour from its start), the user's name otherwise.
-    kind : str
-        ``"auto"`` or ``"user"``.
-    n_points : int
-        REG outer-boundary vertices whose closest CAD contour point is in the zone.
-    mean, median, min, max : float
-        Signed in-plane deviations of those points, mm (NaN when empty). The
-        median is the zone's estimated defect amplitude.
-    passed : bool
-        Every ``|dev| <= tolerance / 2``; False for an empty zone (nothing
-        verifies it).
-    scan_vertices : ndarray of int64
-        Those REG vertices.
-    segments : ndarray of int64
-        CAD contour segments of the zone (segment i joins ``cad_contour[i]``
-        and ``cad_contour[i + 1]``).
-    length : float
-        CAD contour length of the zone, mm.
-    start, end : ndarray, shape (3,)
-        First and last point of the zone along the contour.
-    shape : str
-        ``"line"`` or ``"arc"`` for automatic zones (see :func:`contour_breaks`;
-        ``"curve"`` too for nominal edge zones), ``""`` for user zones.
-    source : str
-        Where the nominal contour came from: ``"mesh"`` (the CAD mesh's
-        corners and arcs) or that of the nominal zones (``"brep"``).
-    """
-
-    name: str
-    kind: str
-    n_points: int
-    mean: float
-    median: float
-    min: float
-    max: float
-    passed: bool
-    scan_vertices: np.ndarray
-    segments: np.ndarray
-    length: float
-    start: np.ndarray
-    end: np.ndarray
-    shape: str = ""
-    source: str = "mesh"
 
 
 @dataclass
@@ -175,6 +52,9 @@ class ContourProfile:
         CAD contour segment each point is assigned to.
     zones : list of ZoneResult
         Automatic zones then user zones.
+    measured : ndarray of bool, shape (q,), optional
+        Points on the part's own edge (False: on an occlusion's or exclusion's
+        rim, left out of the zones); None: all.
     """
 
     cad_contour: np.ndarray
@@ -184,6 +64,7 @@ class ContourProfile:
     closest: np.ndarray
     segment: np.ndarray
     zones: list[ZoneResult]
+    measured: Optional[np.ndarray] = None
 
 
 def _turning_angles(points: np.ndarray) -> np.ndarray:
@@ -268,22 +149,6 @@ def _segment_curvature(a: np.ndarray, seg_m: np.ndarray, corners: np.ndarray) ->
     seg_len = np.linalg.norm(nxt - a, axis=1)
     k[np.abs(k) * seg_len >= 1.9] = 0.0  # a half-circle or more per segment: no arc to trust
     return k
-
-
-def _zone_stats(name: str, kind: str, segs: np.ndarray, point_seg: np.ndarray, dev: np.ndarray,
-                scan_ids: np.ndarray, cc: "_CadContour", tolerance: float, shape: str = "",
-                source: str = "mesh") -> ZoneResult:
-    """Statistics of the points assigned to the zone's CAD segments ``segs``."""
-    inz = np.isin(point_seg, segs)
-    d = dev[inz]
-    if d.size:
-        mean, med, lo, hi = float(d.mean()), float(np.median(d)), float(d.min()), float(d.max())
-        ok = bool(np.all(np.abs(d) <= 0.5 * tolerance))
-    else:
-        mean = med = lo = hi = float("nan")
-        ok = False
-    return ZoneResult(name, kind, int(d.size), mean, med, lo, hi, ok, scan_ids[inz], segs,
-                      float(cc.seg_len[segs].sum()), cc.a[segs[0]].copy(), cc.b[segs[-1]].copy(), shape, source)
 
 
 @dataclass
@@ -454,6 +319,7 @@ def measure_contour(
     arc_correction: bool = True,
     nominal_zones: Optional[Sequence[ZoneSpec]] = None,
     _boundary: Optional[BoundaryModel] = None,
+    _edges: Optional[ScanEdges] = None,
 ) -> Optional[ContourProfile]:
     """Contour profile of REG's outer boundary against the CAD outer contour.
 
@@ -489,7 +355,11 @@ def measure_contour(
     outward normal, of its offset from the closest CAD contour point; at a
     contour vertex it goes to the better-aligned adjacent segment. Curved
     segments are measured against a circular arc (docs/measure.md, "Contour
-    profile").
+    profile"). Vertices on a cut of REG's boundary (an occlusion's or an
+    exclusion's rim, :func:`~bofr_core.measure.coverage.scan_edges`) are not
+    measured; each measured vertex speaks for the contour within its longer
+    REG edge of its closest point, and a zone seen along too little of its
+    length is ``"not measured"``.
     """
     c_loop = outer_loop(cad)
     r_loop = outer_loop(registered)
@@ -499,22 +369,31 @@ def measure_contour(
     p = registered.vertices[r_loop]
     seg, q, dev = cc.deviation(p)
     corners = contour_corners(cc.a, corner_angle)
+    ed = _edges if _edges is not None else scan_edges(registered, cad)
+    measured = ~ed.vertex_cut[r_loop]
+    arc = np.r_[0.0, np.cumsum(cc.seg_len)]
+    pos = arc[seg] + np.minimum(np.linalg.norm(q - cc.a[seg], axis=1), cc.seg_len[seg])
+    step = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
+    reach = np.maximum(step, np.roll(step, 1))
+    seg_measured = measured_lengths(arc, pos[measured], reach[measured])
+
+    def stats(name: str, kind: str, segs: np.ndarray, shape: str = "", src: str = "mesh") -> ZoneResult:
+        return zone_stats(name, kind, segs, seg, dev, r_loop, measured, cc.seg_len, seg_measured, (cc.a, cc.b),
+                          tolerance, shape, src)
+
     if nominal_zones is not None:
         edges = cc.nominal_zones([_coerce_zone(z) for z in nominal_zones])
         source = (edges[0][2].source or "nominal") if edges else "mesh"
         if arc_correction:
             cc.exact_arc_deviation(p, seg, dev, [(segs, z) for _, segs, z in edges
                                                  if z.shape == "arc" and z.center is not None])
-        results = [_zone_stats(name, "auto", segs, seg, dev, r_loop, cc, tolerance, z.shape, z.source or "nominal")
-                   for name, segs, z in edges]
+        results = [stats(name, "auto", segs, z.shape, z.source or "nominal") for name, segs, z in edges]
     else:
         source = "mesh"
         if arc_correction:
             cc.arc_deviation(p, seg, dev, corners)
-        results = [_zone_stats(name, "auto", segs, seg, dev, r_loop, cc, tolerance, shape)
-                   for name, segs, shape in cc.auto_zones(corner_angle)]
+        results = [stats(name, "auto", segs, shape) for name, segs, shape in cc.auto_zones(corner_angle)]
     for zs in zones or ():
         z = _coerce_zone(zs)
-        results.append(_zone_stats(z.name, "user", cc.zone_segments(z), seg, dev, r_loop, cc, tolerance,
-                                   source=source))
-    return ContourProfile(cc.loop, corners, r_loop, dev, q, seg, results)
+        results.append(stats(z.name, "user", cc.zone_segments(z), src=source))
+    return ContourProfile(cc.loop, corners, r_loop, dev, q, seg, results, None if measured.all() else measured)

@@ -29,7 +29,7 @@ from .outliers import DefectRegion, defect_regions, generalized_esd
 _HOLE_KEYS = ("name", "nominal_center", "measured_center", "radius", "nominal_radius", "deviation",
               "deviation_vector", "normal_offset", "normal", "pass", "missing", "fit_rms", "source")
 _ZONE_KEYS = ("name", "kind", "shape", "n_points", "median", "mean", "min", "max", "pass", "length", "start", "end",
-              "source")
+              "source", "status", "measured_length")
 _REGION_KEYS = ("id", "size", "area", "peak_deviation", "mean_deviation", "location", "centroid", "radius",
                 "max_strain", "mean_strain")
 
@@ -73,6 +73,9 @@ class DefectReport:
         CAD outer contour (origin of user arc-length zones at index 0).
     tolerance, position_tolerance, alpha : float
         Settings used.
+    contour_measured : ndarray of bool, shape (q,), optional
+        Contour vertices on the part's own edge (False: an occlusion's or an
+        exclusion's rim, not measured); None: all.
     """
 
     deviation: np.ndarray
@@ -90,6 +93,7 @@ class DefectReport:
     position_tolerance: float
     alpha: float
     max_outlier_fraction: float = 0.1
+    contour_measured: Optional[np.ndarray] = None
 
     def surface_stats(self) -> dict[str, Any]:
         """Summary statistics of the surface deviation (JSON-ready)."""
@@ -159,10 +163,15 @@ class DefectReport:
                          f"{0.5 * self.tolerance:.3f} mm; + = material added):")
             for z in self.contours:
                 med = z.median
+                status = getattr(z, "status", "measured")
+                seen = (f", {100 * z.measured_length / z.length:.0f} % measured" if status != "measured" and z.length > 0
+                        else "")
+                verdict = ("NOT MEASURED (occluded or excluded)" if status == "not measured"
+                           else "PASS" if z.passed else "FAIL")
                 lines.append(
-                    f"  {z.name} ({z.shape or z.kind}, {z.length:.1f} mm, {z.n_points} pts): median {_mm(med)} mm"
+                    f"  {z.name} ({z.shape or z.kind}, {z.length:.1f} mm, {z.n_points} pts{seen}): median {_mm(med)} mm"
                     + (f" ({1000 * med:.0f} µm)" if math.isfinite(med) else "")
-                    + f", mean {_mm(z.mean)}, min {_mm(z.min)}, max {_mm(z.max)}  {'PASS' if z.passed else 'FAIL'}"
+                    + f", mean {_mm(z.mean)}, min {_mm(z.min)}, max {_mm(z.max)}  {verdict}"
                 )
         return "\n".join(lines)
 
@@ -271,4 +280,5 @@ def identify_defects(
         position_tolerance=ptol,
         alpha=float(alpha),
         max_outlier_fraction=float(max_outlier_fraction),
+        contour_measured=prof.measured if prof else None,
     )

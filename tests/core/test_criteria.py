@@ -54,13 +54,78 @@ def test_hausdorff_self_is_zero_and_is_vertex_to_triangle():
 
 
 def test_hausdorff_backward_direction_counts():
-    # REG covers only half the CAD: CAD vertices at x=10 are 5 mm from REG.
+    # REG 2 mm short of the CAD's right edge (material missing along the
+    # part's own edge): CAD vertices at x=10 are 2 mm from REG, and count.
     cad = grid(3, 3, 10, 10)
-    reg = grid(3, 3, 5, 10)
+    reg = grid(3, 3, 8, 10)
     h = hausdorff(reg, cad)
     assert h.forward == pytest.approx(0.0, abs=1e-12)
-    assert h.backward == pytest.approx(5.0)
-    assert h.value == pytest.approx(5.0)
+    assert h.backward == pytest.approx(2.0)
+    assert h.value == pytest.approx(2.0)
+    assert h.coverage == 1.0 and h.covered is None
+
+
+def test_hausdorff_leaves_out_the_cad_beyond_a_cut_in_the_scan():
+    # REG ends 6 mm short, beyond the band of the part's own edge: an
+    # occlusion or an exclusion, not a contour defect. x=5 and x=10 are not covered.
+    cad = grid(3, 3, 10, 10)
+    h = hausdorff(grid(3, 3, 4, 10), cad)
+    assert h.backward == pytest.approx(0.0, abs=1e-12) and h.value == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_array_equal(h.covered, cad.vertices[:, 0] == 0.0)
+    area = cad.vertex_areas()
+    assert h.coverage == pytest.approx(area[cad.vertices[:, 0] == 0.0].sum() / area.sum())  # 0.25
+    old = hausdorff(grid(3, 3, 4, 10), cad, covered_only=False)
+    assert old.backward == pytest.approx(6.0) and old.coverage == 1.0
+
+
+def _cut(mesh, inside):
+    """``mesh`` without the vertices ``inside`` (bool, (n,)) and the faces touching them."""
+    from bofr_core.isolate import submesh
+
+    return submesh(mesh, ~inside)
+
+
+def _dented_plate():
+    """A 100 x 100 mm CAD and its scan with a 0.3 mm dent around (26, 70), registered exactly elsewhere."""
+    cad = grid(51, 51, 100.0, 100.0)
+    v = cad.vertices.copy()
+    r = np.linalg.norm(v[:, :2] - [26.0, 70.0], axis=1)
+    v[:, 2] += 0.3 * np.clip(1.0 - r / 8.0, 0.0, None)
+    return cad, Mesh(v, cad.faces)
+
+
+@pytest.mark.parametrize("centre, radius", [((60.0, 45.0), 15.0), ((50.0, 0.0), 12.0)])
+def test_a_scan_with_a_hole_cut_out_gives_the_hausdorff_of_the_rest(centre, radius):
+    # An occluded patch inside the part, and one cutting its outer edge.
+    cad, scan = _dented_plate()
+    reg = _cut(scan, np.linalg.norm(scan.vertices[:, :2] - centre, axis=1) < radius)
+    h = hausdorff(reg, cad)
+    assert h.value == pytest.approx(0.3, abs=1e-9)  # the dent, not the hole
+    assert hausdorff(reg, cad, covered_only=False).value > 0.5 * radius  # the paper's Eq. 2 measured the hole
+    hole = np.pi * radius**2 * (1.0 if centre[1] > 0 else 0.5) / 100.0**2
+    assert h.coverage == pytest.approx(1.0 - hole, abs=0.02)
+    c = evaluate(reg, reg.vertices, cad)
+    assert c.hausdorff == h.value and c.coverage == h.coverage
+    assert c.fit == robust_fit(h.reg_to_cad, h.cad_to_reg[h.covered])
+    assert c.scalars()["coverage"] == h.coverage
+
+
+def test_full_coverage_gives_the_old_value_exactly():
+    # Noise, a dent and the right edge 1 mm short (a contour defect): every
+    # boundary edge is the part's own, every CAD vertex covered.
+    cad, scan = _dented_plate()
+    rng = np.random.default_rng(3)
+    v = scan.vertices.copy()
+    v[:, 2] += rng.normal(0.0, 0.01, len(v))
+    v[:, 0] *= 0.99
+    reg = Mesh(v, scan.faces)
+    new, old = hausdorff(reg, cad), hausdorff(reg, cad, covered_only=False)
+    assert new.coverage == 1.0 and new.covered is None
+    assert (new.value, new.forward, new.backward) == (old.value, old.forward, old.backward)
+    assert new.backward == pytest.approx(1.0, abs=0.05)
+    np.testing.assert_array_equal(new.cad_to_reg, old.cad_to_reg)
+    c = evaluate(reg, reg.vertices, cad)
+    assert c.fit == robust_fit(old.reg_to_cad, old.cad_to_reg) and c.coverage == 1.0
 
 
 def test_rigid_motion_has_zero_strain_and_stretch():
@@ -106,7 +171,7 @@ def test_evaluate_bundles_every_criterion():
     assert c.qos == pytest.approx(100.0)
     assert c.strain == pytest.approx(0.0, abs=1e-12)
     assert c.reg_to_cad.shape == (cad.n_vertices,)
-    assert set(c.scalars()) == {"hausdorff", "strain", "stretch", "qos", "fit"}
+    assert set(c.scalars()) == {"hausdorff", "strain", "stretch", "qos", "fit", "coverage"}
     assert c.fit == pytest.approx(0.1)  # every two-way distance is 0.1: no outlier, RMS 0.1
 
 
@@ -125,3 +190,21 @@ def test_robust_fit_leaves_out_the_defects_and_hausdorff_does_not():
     rms_all = float(np.sqrt(np.mean(np.r_[c.reg_to_cad, hausdorff(cad, cad, reg_vertices=v).cad_to_reg] ** 2)))
     assert rms_all > 5 * c.fit
     assert robust_fit(np.zeros(0), np.zeros(0)) != robust_fit(np.zeros(0), np.zeros(0))  # NaN when empty
+
+
+def test_a_poor_registration_does_not_turn_the_parts_own_edge_into_a_cut():
+    # In the search, a poor evaluation may pull the part's edge 8 mm in (beyond
+    # the band): the scan as aligned shows it along the CAD's edge, so the CAD
+    # stays covered and the value is Eq. 2's, as before coverage.
+    from bofr_core.measure.coverage import scan_edges
+
+    cad, scan = _dented_plate()
+    v = scan.vertices.copy()
+    v[:, 0] *= 0.92
+    assert not scan_edges(scan, cad, vertices=v).part.all()  # the registered positions alone: a cut
+    c = evaluate(scan, v, cad)
+    old = hausdorff(scan, cad, reg_vertices=v, covered_only=False)
+    assert c.coverage == 1.0 and c.cad_covered is None
+    assert c.hausdorff == old.value == pytest.approx(8.0)
+    # The same registered scan measured on its own (no rest shape): the edge is a cut.
+    assert hausdorff(Mesh(v, scan.faces), cad).coverage < 1.0

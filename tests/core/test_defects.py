@@ -516,3 +516,39 @@ def test_contour_breaks_split_lines_and_fillets():
     kinds = [bool(curved[b]) for b in breaks]
     assert kinds.count(True) == 4 and kinds.count(False) == 4
     assert all(kinds[i] != kinds[(i + 1) % 8] for i in range(8))
+
+
+# ---------------------------------------------------------------------------- occlusions in the contour
+def test_contour_zone_cut_by_an_occlusion_is_partly_measured_not_a_defect():
+    """A half-disc (r 12 mm) missing from the scan on the bottom edge: its rim is
+    not a contour deviation; a zone inside it is "not measured"."""
+    from bofr_core.isolate import submesh
+
+    cad = flat(*plate_2d(area=4.0))
+    v2, f = plate_2d(rect=(0, 0, 100.6, 60), area=1.5)  # the right edge 0.6 mm out: a real defect
+    full = flat(v2, f)
+    reg = submesh(full, np.linalg.norm(v2 - [50.0, 0.0], axis=1) >= 12.0)
+    zones = [Zone("under", arc_interval=(42.0, 58.0)), Zone("beside", arc_interval=(5.0, 30.0))]
+    rep = identify_defects(reg, cad, zones=zones)
+    bottom, right = _zone_on(rep, y=0.0), _zone_on(rep, x=100.0)
+    assert bottom.status == "partly measured" and bottom.passed
+    assert 0.6 < bottom.measured_length / bottom.length < 0.8  # 24 mm missing, give or take a REG edge each side
+    assert max(abs(bottom.min), abs(bottom.max)) < 0.01  # before: min -12 mm, FAIL
+    assert right.status == "measured" and right.measured_length == pytest.approx(right.length)
+    assert right.median == pytest.approx(0.6, abs=0.01) and not right.passed  # the defect is still one
+    user = {z.name: z for z in rep.contours if z.kind == "user"}
+    assert user["under"].status == "not measured" and not user["under"].passed and user["under"].n_points == 0
+    assert user["beside"].status == "measured" and user["beside"].passed
+    rim = ~rep.contour_measured
+    assert rim.sum() > 10
+    np.testing.assert_array_less(12.0 - 1e-6, np.linalg.norm(reg.vertices[rep.contour_vertices[rim], :2]
+                                                              - [50.0, 0.0], axis=1))
+    assert np.linalg.norm(reg.vertices[rep.contour_vertices[rim], :2] - [50.0, 0.0], axis=1).max() < 14.0
+    text = rep.summary()
+    assert "under (user, " in text and "NOT MEASURED" in text and "% measured" in text
+    d = {z["name"]: z for z in rep.to_dict()["contours"]}
+    assert d["under"]["status"] == "not measured" and d["under"]["pass"] is False
+    # The whole scan: every zone measured along its whole length, as before.
+    clean = identify_defects(full, cad, zones=zones)
+    assert clean.contour_measured is None
+    assert all(z.status == "measured" and z.measured_length == pytest.approx(z.length) for z in clean.contours)

@@ -65,6 +65,21 @@ def test_the_inspection_excludes_them_and_the_session_keeps_them(demo, tmp_path)
     insp = pipeline.run_inspection(DEMO / "cad.ply", DEMO / "scan.ply", s)
     assert insp.registered.n_vertices == scan.n_vertices - len(ids)
     assert insp.defects.deviation.shape == (scan.n_vertices - len(ids),)  # statistics on the part only
+    # The CAD under the excluded corner is not covered: it no longer counts in
+    # the Hausdorff distance (it made it 67 mm) nor in the contour zones.
+    from bofr_core.criteria import hausdorff
+
+    h = insp.criteria.hausdorff
+    assert h < 3.0 and h == hausdorff(insp.registered, insp.cad).value
+    assert hausdorff(insp.registered, insp.cad, covered_only=False).value > 20.0
+    cov = insp.criteria.coverage
+    assert 0.9 < cov < 1.0 and not insp.criteria.cad_covered[np.all(insp.cad.vertices[:, :2] < 50.0, axis=1)].any()
+    assert any(f"covers {100 * cov:.1f} % of the CAD" in w for w in insp.warnings)
+    assert session.result_dict(insp)["registered"]["coverage"] == cov
+    status = {z.name: z.status for z in insp.defects.contours}
+    assert status.pop("E1") == "not measured"  # the corner's fillet, excluded whole: no pass, no defect
+    assert "partly measured" in status.values() and "not measured" not in status.values()
+    assert max(abs(z.min) for z in insp.defects.contours if z.n_points) < 3.0
     ex = result_extras(insp)["excluded"]
     assert ex["count"] == len(ids) and ex["by_reason"] == {"excluded by the user": len(ids)}
     mesh, data = registered_output(insp, session.point_data(insp))
