@@ -144,8 +144,16 @@ class DefectsTable(QWidget):
         length = _num(z.get("length")) or 20.0
         detail = (f"{z.get('kind', '')} {_fmt(length, False)} mm, {z.get('n_points', 0)} points, "
                   f"min {_fmt(z.get('min'))}, max {_fmt(z.get('max'))}").strip()
-        return self._item(str(z.get("name", "zone")), _fmt(z.get("median")), detail,
-                          bool(z.get("pass")), loc, max(length / 2, 5.0))
+        status = str(z.get("status") or "measured")
+        seen = _num(z.get("measured_length"))
+        if status != "measured" and seen is not None and length > 0:
+            # an occlusion or a hand exclusion cut the scan's edge here: say how much of the zone was seen
+            detail += f"; {status}, {100 * seen / length:.0f} % of its length seen"
+        it = self._item(str(z.get("name", "zone")), _fmt(z.get("median")), detail,
+                        bool(z.get("pass")), loc, max(length / 2, 5.0))
+        if status == "not measured":  # fails the verdict, but is not a deviation: say so in the column
+            it.setText(3, "NOT MEASURED")
+        return it
 
     def _region_row(self, r: dict, tol: Optional[float]) -> QTreeWidgetItem:
         loc = _point(r.get("location")) or _point(r.get("centroid"))

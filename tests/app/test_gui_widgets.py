@@ -214,6 +214,20 @@ def test_defects_table_rows_and_results(qtbot):
     assert "2 failed" in t.groups["holes"].text(0)
 
 
+def test_defects_table_says_a_zone_under_an_occlusion_was_not_measured(qtbot):
+    zones = [dict(REPORT["contours"][0], name="E1", status="not measured", measured_length=4.0, length=40.0,
+                  **{"pass": False}),
+             dict(REPORT["contours"][0], name="E2", status="partly measured", measured_length=30.0, length=40.0,
+                  **{"pass": True})]
+    t = DefectsTable()
+    qtbot.addWidget(t)
+    t.set_report(dict(REPORT, contours=zones))
+    rows = t.rows("contours")
+    assert [r.text(3) for r in rows] == ["NOT MEASURED", "PASS"]
+    assert "not measured, 10 % of its length seen" in rows[0].text(2)
+    assert "partly measured, 75 % of its length seen" in rows[1].text(2)
+
+
 def test_selecting_a_row_requests_its_location(qtbot):
     t = DefectsTable()
     qtbot.addWidget(t)
