@@ -84,6 +84,13 @@ def rigid_only(cad_path: Path, scan_path: Path, zones: list[dict]):
     return v, identify_defects(reg, cad, cad_query=q, tolerance=TOL, zones=zones), crit, found.isolation.part_index
 
 
+def _worst(errors) -> float:
+    """The largest error, NaN when any defect was not measured (a missing hole): Python's ``max``
+    would skip a NaN that does not come first and hide it."""
+    e = list(errors)
+    return float("nan") if not e or any(np.isnan(v) for v in e) else float(max(e))
+
+
 def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None = None) -> dict:
     """Every defect's KDA vs EDA, MAE, SAE and the surface fit.
 
@@ -136,9 +143,9 @@ def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None =
     dents = [r for r in rows if r["kind"] == "dent"]
     return {
         "defects": rows,
-        "worst_hole_contour_um": max(r["error_um"] for r in holes_contours),
-        "worst_zero_um": max((r["error_um"] for r in zero), default=float("nan")),
-        "worst_dent_um": max((r["error_um"] for r in dents), default=float("nan")),
+        "worst_hole_contour_um": _worst(r["error_um"] for r in holes_contours),
+        "worst_zero_um": _worst(r["error_um"] for r in zero),
+        "worst_dent_um": _worst(r["error_um"] for r in dents),
         "mae_max": max(r["mae"] for r in rows),
         "mae_mean": float(np.mean([r["mae"] for r in rows])),
         "sae_um": 1000 * float(np.percentile(errs, 95)),

@@ -236,7 +236,7 @@ def _align(mesh: Mesh, cad: Mesh, spec: str, align: bool, cad_query: SurfaceQuer
     if not align:
         return AlignmentResult.identity()
     al = align_scan(mesh, cad, spec, cad_query=cad_query, progress=progress, cancel=cancel)
-    return break_tie(al, mesh, cad, cad_query, cancel)  # ambiguous best fits only
+    return break_tie(al, mesh, cad, cad_query, cancel)  # ambiguous or near-ambiguous best fits only
 
 
 def _judge_pieces(scan: Mesh, labels: np.ndarray, k: int, cad: Mesh, cad_query: SurfaceQuery, align: bool,

@@ -1,9 +1,9 @@
 """Boundary tie-break
 ==================
 
-When the best fit is ambiguous (two distinct poses within the score's
-margin: a near-symmetric outline, with occluded patches whose missing area
-swamps what the holes tell apart), :func:`break_tie` compares the two poses
+When the best fit is ambiguous or nearly so (two distinct poses within a
+few of the score's margins: a near-symmetric outline, with occluded patches
+whose missing area swamps what the holes tell apart), :func:`break_tie` compares the two poses
 by their boundaries instead: how far the scan's boundary vertices (holes,
 outer contour) lie from the CAD's boundary and back. Holes that do not meet
 are what tells a rotated pose; occlusion loops cost about the same in both.
@@ -71,8 +71,9 @@ def refine(mesh: Mesh, T: np.ndarray, cad: Mesh, cad_query: SurfaceQuery, cancel
 
 def break_tie(al: AlignmentResult, scan: Mesh, cad: Mesh, cad_query: SurfaceQuery,
               cancel: Optional[CancelToken] = None, max_iter: int = 50) -> AlignmentResult:
-    """``al``, or the runner-up pose when the boundaries clearly prefer it (ambiguous best fits only);
-    ``ambiguous`` is cleared when the boundaries clearly prefer either pose.
+    """``al``, or the runner-up pose when the boundaries clearly prefer it (ambiguous best fits, and
+    those whose runner-up the best fit refined); ``ambiguous`` is cleared when the boundaries clearly
+    prefer either pose.
 
     The runner-up (the refined hypothesis not chosen) is refined again from
     its hypothesis exactly as :func:`~.best_fit.align_rigid` refines the
@@ -81,7 +82,11 @@ def break_tie(al: AlignmentResult, scan: Mesh, cad: Mesh, cad_query: SurfaceQuer
     winner ``chosen_by: "boundary tie-break"`` and clears ``ambiguous``
     (the scores stay as the best fit measured them, swapped).
     """
-    if not al.ambiguous or al.method != "best-fit":
+    # Also when the runner-up was close enough for the best fit to refine it (within a few margins):
+    # a near-symmetric outline with occlusions can prefer the rotated pose by more than the
+    # ambiguity margin (held-out S2, seed 1, 4 occlusions: 11 % better, upside down).
+    runner_refined = any("refined_score" in h and not h.get("chosen") for h in al.hypotheses)
+    if al.method != "best-fit" or not (al.ambiguous or runner_refined):
         return al
     recs = [dict(h) for h in al.hypotheses]
     chosen = next((i for i, h in enumerate(recs) if h.get("chosen")), None)

@@ -60,6 +60,19 @@ def test_clean_scan_is_left_whole_and_its_ambiguous_pose_resolved():
     assert np.abs(x[:, :2] - c.manufactured.vertices[:, :2]).max() < 3.0  # the 18 mm sag foreshortens ~2.5 mm
 
 
+def test_a_rotated_pose_preferred_by_more_than_the_ambiguity_margin_is_still_checked_on_the_boundaries():
+    # Held-out (benchmarks/held_out.py): the saddle S2 at seed 1 with 4 occlusions; its best fit prefers the
+    # pose turned 180 deg by 11 %, above the 5 % ambiguity margin, and the holes then miss each other.
+    from bofr_core.synthetic import ScanConditions
+
+    c = make_case("S2", seed=1, conditions=ScanConditions(occlusions=4))
+    sel = select_part(c.scan, c.cad, max_scan_triangles=SMALL)
+    x = sel.alignment.apply(c.scan.vertices)
+    assert np.abs(x[:, :2] - c.manufactured.vertices[:, :2]).max() < 3.0  # upside down: ~200 mm
+    chosen = next(h for h in sel.alignment.hypotheses if h.get("chosen"))
+    assert chosen.get("chosen_by") == "boundary tie-break"
+
+
 def test_a_scan_that_is_mostly_clutter_is_refused():
     c = case("A1")
     # a table four times the part's size as a separate piece
