@@ -1,8 +1,8 @@
 """Boundary tie-break
 ==================
 
-When the best fit is ambiguous or nearly so (two distinct poses within a
-few of the score's margins: a near-symmetric outline, with occluded patches
+When the best fit is ambiguous or nearly so (two distinct poses within
+:data:`CHECK_MARGIN` of each other's score: a near-symmetric outline, with occluded patches
 whose missing area swamps what the holes tell apart), :func:`break_tie` compares the two poses
 by their boundaries instead: how far the scan's boundary vertices (holes,
 outer contour) lie from the CAD's boundary and back. Holes that do not meet
@@ -27,6 +27,7 @@ from ._result import AlignmentResult
 from ._sample import weighted_median
 from ._transforms import homogeneous, rotation_angle_deg
 
+CHECK_MARGIN = 0.3  # the boundaries are compared when the distinct runner-up's score is within 30 % of the best's
 CLEAR_RATIO = 0.8  # the runner-up wins when its boundary score is below this fraction of the chosen one's
 _CAP_EDGES = 3.0  # boundary distances are capped at this many scan edge lengths
 _SAMPLE_MM = 0.5  # CAD boundary polylines are sampled this finely
@@ -72,25 +73,27 @@ def refine(mesh: Mesh, T: np.ndarray, cad: Mesh, cad_query: SurfaceQuery, cancel
 def break_tie(al: AlignmentResult, scan: Mesh, cad: Mesh, cad_query: SurfaceQuery,
               cancel: Optional[CancelToken] = None, max_iter: int = 50) -> AlignmentResult:
     """``al``, or the runner-up pose when the boundaries clearly prefer it (ambiguous best fits, and
-    those whose runner-up the best fit refined); ``ambiguous`` is cleared when the boundaries clearly
-    prefer either pose.
+    those whose distinct runner-up scored within :data:`CHECK_MARGIN`); ``ambiguous`` is cleared
+    when the boundaries clearly prefer either pose.
 
-    The runner-up (the refined hypothesis not chosen) is refined again from
+    The distinct runner-up (the hypothesis not chosen) is refined again from
     its hypothesis exactly as :func:`~.best_fit.align_rigid` refines the
     winner (robust ICP on every vertex, area-weighted). Each compared pose's
     hypothesis record gets its ``boundary_score``; a switch marks the new
     winner ``chosen_by: "boundary tie-break"`` and clears ``ambiguous``
     (the scores stay as the best fit measured them, swapped).
     """
-    # Also when the runner-up was close enough for the best fit to refine it (within a few margins):
-    # a near-symmetric outline with occlusions can prefer the rotated pose by more than the
-    # ambiguity margin (held-out S2, seed 1, 4 occlusions: 11 % better, upside down).
-    runner_refined = any("refined_score" in h and not h.get("chosen") for h in al.hypotheses)
-    if al.method != "best-fit" or not (al.ambiguous or runner_refined):
+    # Also when the distinct runner-up is within CHECK_MARGIN: a near-symmetric outline with
+    # occlusions can prefer the rotated pose by more than the ambiguity margin (held-out S2,
+    # seed 1, 4 occlusions, uneven density: by 20 %, upside down).
+    close = al.runner_up_score is not None and al.runner_up_score <= al.score * (1.0 + CHECK_MARGIN)
+    if al.method != "best-fit" or not (al.ambiguous or close):
         return al
     recs = [dict(h) for h in al.hypotheses]
     chosen = next((i for i, h in enumerate(recs) if h.get("chosen")), None)
-    runner = next((i for i, h in enumerate(recs) if not h.get("chosen") and "refined_score" in h), None)
+    # the distinct runner-up the best fit scored (refined when it was within a few margins)
+    runner = next((i for i, h in enumerate(recs) if not h.get("chosen") and "transform" in h
+                   and al.runner_up_score in (h.get("refined_score"), h.get("final_score"))), None)
     if chosen is None or runner is None:
         return al
     Tr, d = refine(scan, np.asarray(recs[runner]["transform"], dtype=np.float64), cad, cad_query, cancel, max_iter)
@@ -109,6 +112,6 @@ def break_tie(al: AlignmentResult, scan: Mesh, cad: Mesh, cad_query: SurfaceQuer
     area = scan.vertex_areas()
     rms = float(np.sqrt((area * d * d).sum() / area.sum()))
     return dataclasses.replace(
-        al, transform=Tr, score=float(recs[runner]["refined_score"]), runner_up_score=float(al.score),
+        al, transform=Tr, score=float(recs[runner].get("refined_score", recs[runner]["final_score"])), runner_up_score=float(al.score),
         ambiguous=False, runner_up_angle_deg=rotation_angle_deg(Tr[:3, :3], al.rotation), hypotheses=recs,
         rms_mm=rms, median_mm=weighted_median(d, area))

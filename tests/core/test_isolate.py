@@ -61,11 +61,11 @@ def test_clean_scan_is_left_whole_and_its_ambiguous_pose_resolved():
 
 
 def test_a_rotated_pose_preferred_by_more_than_the_ambiguity_margin_is_still_checked_on_the_boundaries():
-    # Held-out (benchmarks/held_out.py): the saddle S2 at seed 1 with 4 occlusions; its best fit prefers the
-    # pose turned 180 deg by 11 %, above the 5 % ambiguity margin, and the holes then miss each other.
+    # Held-out (benchmarks/held_out.py): the saddle S2 at seed 1 with 4 occlusions and uneven density; its
+    # best fit prefers the pose turned 180 deg by 20 %, far above the 5 % ambiguity margin.
     from bofr_core.synthetic import ScanConditions
 
-    c = make_case("S2", seed=1, conditions=ScanConditions(occlusions=4))
+    c = make_case("S2", seed=1, conditions=ScanConditions(occlusions=4, uneven=True))
     sel = select_part(c.scan, c.cad, max_scan_triangles=SMALL)
     x = sel.alignment.apply(c.scan.vertices)
     assert np.abs(x[:, :2] - c.manufactured.vertices[:, :2]).max() < 3.0  # upside down: ~200 mm
