@@ -6,8 +6,9 @@ The parts of a finished batch folder (written by ``bofr batch``, read with
 why a part failed, one row each, PASS green and FAIL red. Opening a part
 (double-click, Enter or *Open part*) asks the main window to reopen its saved
 session (:func:`bofr_core.session.load_inspection`), so it is inspected with
-every tool of the window. Running a batch stays the CLI's job (it needs a
-Dask cluster); the view only reads.
+every tool of the window. *Run batch...* asks for the dialog of
+:mod:`app.batch_run`, which runs ``bofr batch`` in a child process and shows
+its folder here when it ends, with its exit status (:meth:`BatchView.show_run_status`).
 """
 from __future__ import annotations
 
@@ -45,6 +46,8 @@ class BatchView(QWidget):
     -------
     browseRequested()
         The user wants to choose a batch folder.
+    runRequested()
+        The user wants to run a new batch (the dialog of :mod:`app.batch_run`).
     openRequested(str)
         Reopen this part's session folder.
     error(str, str)
@@ -52,6 +55,7 @@ class BatchView(QWidget):
     """
 
     browseRequested = Signal()
+    runRequested = Signal()
     openRequested = Signal(str)
     error = Signal(str, str)
 
@@ -62,6 +66,10 @@ class BatchView(QWidget):
         self.browse = QPushButton("Open batch folder...")
         self.browse.setToolTip("Choose a folder written by 'bofr batch' (it holds batch.json and summary.csv)")
         self.browse.clicked.connect(self.browseRequested)
+        self.run_batch = QPushButton("Run batch...")
+        self.run_batch.setToolTip("Inspect many scans of one part against one CAD with the shown settings "
+                                  "(bofr batch, in a separate process), then list them here")
+        self.run_batch.clicked.connect(self.runRequested)
         self.open_part = QPushButton("Open part")
         self.open_part.setToolTip("Reopen the selected part's inspection in the window (no recomputation); "
                                   "double-click a row does the same")
@@ -69,6 +77,9 @@ class BatchView(QWidget):
         self.open_part.clicked.connect(self._open_selected)
         self.summary = QLabel("<i>no batch: open a batch folder</i>")
         self.summary.setWordWrap(True)
+        self.run_status = QLabel("")  # how the last batch run from the window ended (exit status)
+        self.run_status.setWordWrap(True)
+        self.run_status.setVisible(False)
         self.table = QTableWidget(0, len(COLUMNS))
         self.table.setHorizontalHeaderLabels(COLUMNS)
         self.table.setToolTip("The batch's parts: double-click (or Enter) opens one")
@@ -83,11 +94,13 @@ class BatchView(QWidget):
         self.table.installEventFilter(self)
         top = QHBoxLayout()
         top.addWidget(self.browse)
+        top.addWidget(self.run_batch)
         top.addWidget(self.open_part)
         top.addStretch(1)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(2, 2, 2, 2)
         lay.addLayout(top)
+        lay.addWidget(self.run_status)
         lay.addWidget(self.summary)
         lay.addWidget(self.table, 1)
 
@@ -107,11 +120,9 @@ class BatchView(QWidget):
 
     def _fill(self) -> None:
         b = self.batch
-        parts = b.parts
-        n_pass = sum(p.verdict == "PASS" for p in parts)
-        n_err = sum(p.verdict == "ERROR" for p in parts)
+        parts, n = b.parts, b.counts()
         self.summary.setText(f"<b>{self.folder.name}</b>: {len(parts)} parts of {Path(b.cad).name}, "
-                             f"{n_pass} PASS, {len(parts) - n_pass - n_err} FAIL, {n_err} not inspected "
+                             f"{n['passed']} PASS, {n['failed']} FAIL, {n['not_inspected']} not inspected "
                              f"(tolerance {b.tolerance:g} mm)")
         self.table.setRowCount(len(parts))
         for i, p in enumerate(parts):
@@ -127,6 +138,13 @@ class BatchView(QWidget):
                 self.table.setItem(i, j, item)
         self.table.clearSelection()
         self.open_part.setEnabled(False)
+
+    def show_run_status(self, text: str, ok: bool) -> None:
+        """Say how the batch run from the window ended (``ok``: every part inspected)."""
+        color = "#148228" if ok else "#b41e1e"
+        self.run_status.setText(f'<span style="color:{color}"><b>{text}</b></span>')
+        self.run_status.setToolTip(text)
+        self.run_status.setVisible(bool(text))
 
     # ------------------------------------------------------------------ opening a part
     def part_folder(self, row: int) -> Optional[Path]:

@@ -29,6 +29,7 @@ from PySide6.QtWidgets import (QDockWidget, QFileDialog, QMainWindow, QMessageBo
 from bofr_core import __version__
 from bofr_core.pipeline import Inspection
 
+from .alignment_panel import AlignmentTool
 from .annotations import AnnotationsModel
 from .banner import WarningBanner
 from .batch_view import BatchView
@@ -81,6 +82,7 @@ class MainWindow(QMainWindow):
         self.inputs, self.run_panel, self.settings_panel = InputsPanel(), RunPanel(), SettingsPanel()
         self.settings_panel.restore(self.store)
         self.exclusion = ExclusionTool(self.scene, self.controller, self)
+        self.alignment = AlignmentTool(self.scene, self.controller, self.settings_panel.alignment, self)
         left = QWidget()
         ll = QVBoxLayout(left)
         ll.setContentsMargins(2, 2, 2, 2)
@@ -115,6 +117,8 @@ class MainWindow(QMainWindow):
         self._make_actions()
         self._make_menus()
         self._wire()
+        from .batch_run import install_batch_run  # File > Run batch...: runs bofr batch in a child process
+        install_batch_run(self)
         self.resize(1500, 950)
         self.resizeDocks([self.docks["inspection"], self.docks["pareto"]], [370, 440], Qt.Orientation.Horizontal)
         self.resizeDocks([self.docks["defects"]], [230], Qt.Orientation.Vertical)

@@ -9,8 +9,11 @@
 
 Exit codes: 0 ok; 2 a user's mistake (a bad file, flag, zone file or output
 folder: one line on stderr naming it); 1 another failure ("internal error ...
-please report it" only for a bug); 130 stopped by SIGINT (Ctrl-C), 143 by
-SIGTERM (one line; nothing half-done is written: :mod:`bofr_core.cli_signals`).
+please report it" only for a bug); 3 ``bofr batch`` finished but one or more
+parts could not be inspected (every other part, summary.csv and the trend
+report are complete; a part out of tolerance is a result: exit 0); 130
+stopped by SIGINT (Ctrl-C), 143 by SIGTERM (one line; nothing half-done is
+written: :mod:`bofr_core.cli_signals`).
 """
 from __future__ import annotations
 
@@ -28,6 +31,7 @@ if TYPE_CHECKING:
     from .pipeline import Inspection, InspectionSettings
 
 EXIT_OK, EXIT_FAILURE, EXIT_INPUT, EXIT_CANCELLED = 0, 1, 2, 130  # 143 for SIGTERM
+EXIT_NOT_INSPECTED = 3  # bofr batch: some parts could not be inspected (the others are complete)
 
 
 class ProgressPrinter:
@@ -367,16 +371,12 @@ def cmd_batch(args: argparse.Namespace) -> int:
     except ImportError as exc:
         print(f"bofr: no trend report ({exc}): install the report extra: pip install -e '.[report]'", file=sys.stderr)
     if not args.quiet:
-        n = len(batch.parts)
-        n_err = sum(p.verdict == "ERROR" for p in batch.parts)
-        n_pass = sum(p.verdict == "PASS" for p in batch.parts)
-        print(f"{n} parts: {n_pass} pass, {n - n_pass - n_err} fail, {n_err} not inspected "
-              f"({sum(p.status == 'skipped' for p in batch.parts)} already complete); {batch.seconds:.1f} s on "
-              f"{batch.scheduler}")
         for p in batch.failed:
             print(f"  {p.serial}: {p.verdict}: {'; '.join(p.failures) or p.error}")
         print("wrote " + ", ".join(str(p) for p in paths.values()))
-    return EXIT_OK
+        print(f"{batch.tally()} ({batch.counts()['skipped']} already complete); {batch.seconds:.1f} s on "
+              f"{batch.scheduler}")  # the last line: what a script reads, with the exit code
+    return EXIT_NOT_INSPECTED if batch.not_inspected else EXIT_OK
 
 
 def build_parser() -> argparse.ArgumentParser:

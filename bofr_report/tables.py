@@ -40,10 +40,11 @@ from typing import TYPE_CHECKING, Optional, Sequence
 import numpy as np
 
 from bofr_core import __version__
+from bofr_core.measure import inspection_verdict
 from bofr_core.registration import METHODS
 
 if TYPE_CHECKING:
-    from bofr_core.measure import DefectReport
+    from bofr_core.measure import DefectRegion, DefectReport, HoleResult
     from bofr_core.measure.annotations import Annotations
     from bofr_core.pipeline import Inspection
 
@@ -292,27 +293,12 @@ def verdict(insp: Inspection) -> Verdict:
     -------
     Verdict
     """
-    df = insp.defects
-    tol = float(insp.settings.tolerance)
-    half = 0.5 * tol
-    dev = np.asarray(df.deviation, dtype=np.float64)
-    ptol = float(df.position_tolerance)
-    checks = [
-        FeatureCheck("Holes", len(df.holes), sum(1 for h in df.holes if not h.passed),
-                     f"position within Ø{ptol:.3f} mm (2|d| <= Ø); a missing hole fails"),
-        FeatureCheck("Contour zones", len(df.contours), sum(1 for z in df.contours if not z.passed),
-                     f"every edge point within ±{half:.3f} mm"),
-        FeatureCheck("Defect regions", len(df.regions),
-                     sum(1 for r in df.regions if region_out_of_tolerance(r.peak_deviation, tol)),
-                     f"|peak deviation| <= {half:.3f} mm"),
-        FeatureCheck("Surface profile", 1, int(bool(dev.size) and float(np.max(np.abs(dev))) > half),
-                     f"every vertex within ±{half:.3f} mm"),
-    ]
+    v = inspection_verdict(insp.defects, float(insp.settings.tolerance))  # the one rule: bofr_core.measure.verdict
     return Verdict(
-        passed=all(c.passed for c in checks),
+        passed=v.passed,
         provisional=bool(getattr(insp.search, "cancelled", False)),
-        checks=checks,
-        tolerance=tol,
+        checks=[FeatureCheck(c.kind, c.inspected, c.out_of_tolerance, c.rule) for c in v.checks],
+        tolerance=v.tolerance,
     )
 
 
@@ -329,76 +315,77 @@ def summary_table(v: Verdict) -> Table:
     )
 
 
+def _feature_table(key: str, title: str, columns: Sequence[tuple[str, str, float]],
+                   rows: Sequence[tuple[list[str], bool]], note: str, empty: str) -> Table:
+    """A pass/fail table of features: ``columns`` as (heading, align, width), ``rows`` as (cells, passed)."""
+    return Table(key, title, [c[0] for c in columns], [r[0] for r in rows], [bool(r[1]) for r in rows],
+                 note=note, align=[c[1] for c in columns], widths=[c[2] for c in columns], empty=empty)
+
+
+def _hole_row(h: HoleResult) -> tuple[list[str], bool]:
+    nom_d = 2.0 * float(h.nominal_radius)
+    if h.missing:
+        return [h.name, fmt_xyz(h.nominal_center), "not found on the scan", f"{nom_d:.3f}", "n/a", "n/a", "n/a",
+                "FAIL"], h.passed
+    return [h.name, fmt_xyz(h.nominal_center), fmt_xyz(h.measured_center), f"{nom_d:.3f}",
+            f"{2.0 * float(h.radius):.3f}", f"{float(h.deviation):.3f}", fmt_mm(h.normal_offset),
+            _pf(h.passed)], h.passed
+
+
 def hole_table(df: DefectReport) -> Table:
     """Holes: nominal and measured centre, diameters, position deviation, pass/fail."""
-    rows, status = [], []
-    for h in df.holes:
-        nom_d = 2.0 * float(h.nominal_radius)
-        if h.missing:
-            rows.append([h.name, fmt_xyz(h.nominal_center), "not found on the scan", f"{nom_d:.3f}", "n/a",
-                         "n/a", "n/a", "FAIL"])
-        else:
-            rows.append([
-                h.name, fmt_xyz(h.nominal_center), fmt_xyz(h.measured_center), f"{nom_d:.3f}",
-                f"{2.0 * float(h.radius):.3f}", f"{float(h.deviation):.3f}", fmt_mm(h.normal_offset),
-                _pf(h.passed),
-            ])
-        status.append(bool(h.passed))
     ptol = float(df.position_tolerance)
-    return Table(
+    return _feature_table(
         "holes", "Holes",
-        ["Hole", "Nominal centre x, y, z (mm)", "Measured centre x, y, z (mm)", "Nominal Ø (mm)",
-         "Measured Ø (mm)", "Position dev. (mm)", "Normal offset (mm)", "Result"],
-        rows, status,
+        [("Hole", "l", 0.5), ("Nominal centre x, y, z (mm)", "l", 2.0), ("Measured centre x, y, z (mm)", "l", 2.0),
+         ("Nominal Ø (mm)", "r", 0.9), ("Measured Ø (mm)", "r", 0.9), ("Position dev. (mm)", "r", 0.9),
+         ("Normal offset (mm)", "r", 0.9), ("Result", "l", 0.6)],
+        [_hole_row(h) for h in df.holes],
         note=(f"Position deviation: measured minus nominal centre in the CAD tangent plane. ISO 1101 position, "
               f"zone Ø{ptol:.3f} mm: a hole passes when 2 × deviation <= {ptol:.3f} mm "
               f"(deviation <= {0.5 * ptol:.3f} mm). The normal offset is reported, not toleranced."),
-        align=["l", "l", "l", "r", "r", "r", "r", "l"], widths=[0.5, 2.0, 2.0, 0.9, 0.9, 0.9, 0.9, 0.6],
         empty="The CAD has no holes (no inner boundary loops).",
     )
 
 
 def contour_table(df: DefectReport) -> Table:
     """Contour zones: in-plane edge deviation statistics, pass/fail."""
-    rows, status = [], []
-    for z in df.contours:
-        rows.append([z.name, z.kind, f"{float(z.length):.1f}", str(int(z.n_points)), fmt_mm(z.median),
-                     fmt_mm(z.mean), fmt_mm(z.min), fmt_mm(z.max), _pf(z.passed)])
-        status.append(bool(z.passed))
     half = 0.5 * float(df.tolerance)
-    return Table(
+    return _feature_table(
         "contours", "Contour zones",
-        ["Zone", "Kind", "Length (mm)", "Points", "Median (mm)", "Mean (mm)", "Min (mm)", "Max (mm)", "Result"],
-        rows, status,
+        [("Zone", "l", 0.7), ("Kind", "l", 0.5), ("Length (mm)", "r", 0.8), ("Points", "r", 0.6),
+         ("Median (mm)", "r", 0.8), ("Mean (mm)", "r", 0.8), ("Min (mm)", "r", 0.8), ("Max (mm)", "r", 0.8),
+         ("Result", "l", 0.6)],
+        [([z.name, z.kind, f"{float(z.length):.1f}", str(int(z.n_points)), fmt_mm(z.median), fmt_mm(z.mean),
+           fmt_mm(z.min), fmt_mm(z.max),
+           "NOT MEASURED" if getattr(z, "status", "") == "not measured" else _pf(z.passed)], z.passed)
+          for z in df.contours],
         note=(f"Signed in-plane distance of the scan's outer edge to the CAD contour (+ = material added, "
               f"- = missing). A zone passes when every point is within ±{half:.3f} mm; the median is its "
               "estimated defect amplitude. Zones split at corners."),
-        align=["l", "l", "r", "r", "r", "r", "r", "r", "l"], widths=[0.7, 0.5, 0.8, 0.6, 0.8, 0.8, 0.8, 0.8, 0.6],
         empty="No contour measured (closed surface or no outer boundary).",
     )
 
 
+def _region_row(r: DefectRegion, tolerance: float) -> tuple[list[str], bool]:
+    out = region_out_of_tolerance(r.peak_deviation, tolerance)
+    return [f"R{int(r.id)}", str(int(r.size)), f"{float(r.area):.1f}", fmt_mm(r.peak_deviation),
+            fmt_mm(r.mean_deviation), fmt_xyz(r.location), f"{float(r.radius):.1f}", fmt_strain(r.max_strain),
+            "FAIL" if out else "PASS"], not out
+
+
 def region_table(df: DefectReport, tolerance: float) -> Table:
     """Defect regions (ESD outliers): size, peak, location, strain, within/beyond +-tol/2."""
-    rows, status = [], []
-    for r in df.regions:
-        out = region_out_of_tolerance(r.peak_deviation, tolerance)
-        rows.append([
-            f"R{int(r.id)}", str(int(r.size)), f"{float(r.area):.1f}", fmt_mm(r.peak_deviation),
-            fmt_mm(r.mean_deviation), fmt_xyz(r.location), f"{float(r.radius):.1f}", fmt_strain(r.max_strain),
-            "FAIL" if out else "PASS",
-        ])
-        status.append(not out)
     half = 0.5 * tolerance
-    return Table(
+    return _feature_table(
         "regions", "Defect regions",
-        ["Region", "Vertices", "Area (mm²)", "Peak dev. (mm)", "Mean dev. (mm)", "Peak at x, y, z (mm)",
-         "Radius (mm)", "Max strain", "Result"],
-        rows, status,
+        [("Region", "l", 0.6), ("Vertices", "r", 0.7), ("Area (mm²)", "r", 0.8), ("Peak dev. (mm)", "r", 0.9),
+         ("Mean dev. (mm)", "r", 0.9), ("Peak at x, y, z (mm)", "l", 2.0), ("Radius (mm)", "r", 0.7),
+         ("Max strain", "r", 0.8), ("Result", "l", 0.6)],
+        [_region_row(r, tolerance) for r in df.regions],
         note=(f"Connected regions of vertices flagged by the generalised ESD (Grubbs) test, alpha = "
               f"{float(df.alpha):g}. A region is out of tolerance when |peak| > {half:.3f} mm. A high registration "
               "strain inside a region hints at a registration artefact rather than a defect."),
-        align=["l", "r", "r", "r", "r", "l", "r", "r", "l"], widths=[0.6, 0.7, 0.8, 0.9, 0.9, 2.0, 0.7, 0.8, 0.6],
         empty="No outlier region: the deviations are consistent with the scanner noise.",
     )
 

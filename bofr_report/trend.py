@@ -223,10 +223,8 @@ def failed_table(batch: BatchResult) -> Table:
 
 
 def _header(batch: BatchResult) -> tuple[str, str]:
-    n = len(batch.parts)
-    n_pass = sum(p.verdict == "PASS" for p in batch.parts)
-    n_err = sum(p.verdict == "ERROR" for p in batch.parts)
-    line = f"{n} parts: {n_pass} pass, {n - n_pass - n_err} fail, {n_err} not inspected"
+    c = batch.counts()
+    line = f"{c['parts']} parts: {c['passed']} pass, {c['failed']} fail, {c['not_inspected']} not inspected"
     meta = (f"CAD {Path(batch.cad).name} · {time.strftime('%Y-%m-%d %H:%M')} · BOFR Inspect {__version__} · "
             f"tolerance {batch.tolerance:g} mm · all lengths in mm")
     return line, meta

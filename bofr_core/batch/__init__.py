@@ -160,8 +160,6 @@ def _run_tasks(client: Any, cad: Path, todo: list[PartSpec], dirs: dict[str, Pat
                report: bool, retries: int, progress: Optional[ProgressCallback], cancel: Optional[CancelToken],
                done: int, total: int) -> dict[str, PartResult]:
     """Submit one task per part and collect them as they finish."""
-    from distributed import as_completed
-
     t0 = time.perf_counter()
     futures = {client.submit(inspect_part, str(cad), p.scan, str(dirs[p.serial]), sd, report,
                              key=f"bofr-part-{serial_dir(p.serial)}-{time.time_ns()}", retries=int(retries),
@@ -170,10 +168,10 @@ def _run_tasks(client: Any, cad: Path, todo: list[PartSpec], dirs: dict[str, Pat
     new = 0
     emit(progress, Progress("batch", done, total, f"{len(todo)} parts to inspect, {done} already complete"))
     try:
-        for fut in as_completed(futures):
+        for fut, lost in _completed(client, list(futures), cancel):
             p = futures[fut]
             try:
-                r = fut.result()
+                r = _outcome_on_disk(dirs[p.serial]) if lost else fut.result()
             except Exception as exc:  # the task raised after its retries, or its workers kept dying
                 r = {"status": "failed", "error": f"internal error ({type(exc).__name__}: {exc})",
                      "wall_s": float("nan")}
@@ -195,3 +193,60 @@ def _run_tasks(client: Any, cad: Path, todo: list[PartSpec], dirs: dict[str, Pat
         client.cancel(list(futures))
         raise
     return out
+
+
+POLL_S = 2.0
+"""While no part finishes, how often the scheduler is asked for the states of the tasks, s."""
+
+
+def _completed(client: Any, futures: list[Any], cancel: Optional[CancelToken]) -> Iterator[tuple[Any, bool]]:
+    """Each future as it finishes, and whether its notification was lost.
+
+    Instead of ``distributed.as_completed``, which can wait forever after a
+    worker died (dask/distributed#6074; seen in tests/core/test_batch.py's
+    killed-worker test in about 3 runs of 4 in one test order: the scheduler
+    held all four results, the batch waited): the futures' own states are
+    polled (6 runs of 6 passed), and as a last resort, while
+    nothing finishes, the scheduler is asked every :data:`POLL_S` s; a task
+    it holds finished (``memory``/``erred``) is yielded as lost, its outcome
+    read from the part's folder instead of Dask.
+    """
+    pending = list(futures)
+    asked = time.perf_counter()
+    while pending:
+        check(cancel)
+        ready, lost = [f for f in pending if f.done()], False
+        if not ready and time.perf_counter() - asked > POLL_S:
+            asked = time.perf_counter()
+            states = _task_states(client, [f.key for f in pending])
+            ready, lost = [f for f in pending if states.get(f.key) in ("memory", "erred")], True
+        if not ready:
+            time.sleep(0.05)
+            continue
+        for f in ready:
+            pending.remove(f)
+            yield f, lost
+
+
+def _task_states(client: Any, keys: list[str]) -> dict[str, str]:
+    """The scheduler's state of each task ({} if it cannot be asked)."""
+    def states(dask_scheduler: Any, keys: list[str]) -> dict[str, str]:
+        return {k: (dask_scheduler.tasks[k].state if k in dask_scheduler.tasks else "forgotten") for k in keys}
+
+    try:
+        return client.run_on_scheduler(states, keys=keys)
+    except Exception:  # noqa: BLE001 (the scheduler is going away: the next poll or the client says so)
+        return {}
+
+
+def _outcome_on_disk(outdir: Path) -> dict[str, Any]:
+    """A finished part's outcome from its folder (``result.json``, else ``error.json``)."""
+    import json
+
+    if load_result(outdir) is not None:
+        return {"status": "done", "error": "", "wall_s": float("nan")}
+    try:
+        err = json.loads((outdir / "error.json").read_text(encoding="utf-8"))["error"]
+    except (OSError, ValueError, KeyError, TypeError):
+        err = "internal error (the task ended but wrote neither result.json nor error.json)"
+    return {"status": "failed", "error": str(err), "wall_s": float("nan")}

@@ -96,6 +96,25 @@ class BatchResult:
         """Parts that did not pass: out of tolerance or not inspected."""
         return [p for p in self.parts if p.verdict != "PASS"]
 
+    @property
+    def not_inspected(self) -> list[PartResult]:
+        """Parts that could not be inspected (verdict ``ERROR``: a bad file, no convergence ...)."""
+        return [p for p in self.parts if p.verdict == "ERROR"]
+
+    def counts(self) -> dict[str, int]:
+        """Parts by outcome: ``parts``, ``passed``, ``failed`` (inspected, out of tolerance),
+        ``not_inspected`` (``ERROR``) and ``skipped`` (complete from an earlier run)."""
+        n_pass = sum(p.verdict == "PASS" for p in self.parts)
+        n_err = len(self.not_inspected)
+        return {"parts": len(self.parts), "passed": n_pass, "failed": len(self.parts) - n_pass - n_err,
+                "not_inspected": n_err, "skipped": sum(p.status == "skipped" for p in self.parts)}
+
+    def tally(self) -> str:
+        """One line: ``"3 parts: 1 passed, 1 failed, 1 could not be inspected"``."""
+        c = self.counts()
+        return (f"{c['parts']} parts: {c['passed']} passed, {c['failed']} failed, "
+                f"{c['not_inspected']} could not be inspected")
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form (``batch.json``)."""
         from ..files import jsonable
@@ -126,42 +145,23 @@ def part_features(d: dict[str, Any]) -> tuple[dict[str, float], list[str], str]:
     zone ``<zone>_median_mm``, ``_min_mm``, ``_max_mm``, and ``surface_mean_mm``,
     ``surface_std_mm``, ``surface_rms_mm``, ``surface_min_mm``,
     ``surface_max_mm``, ``surface_absmax_mm``, ``regions`` (count). The
-    verdict follows the report's rules (bofr_report.tables): a hole outside its
-    position zone or missing, a zone with a point beyond tol/2, a defect
-    region or a surface vertex beyond tol/2 fails the part.
+    verdict and failures are the report's: :func:`bofr_core.measure.verdict.result_verdict`.
     """
+    from ..measure.verdict import result_verdict, surface_absmax
+
     s = d.get("surface", {})
-    tol = _num(d.get("settings", {}).get("tolerance", s.get("tolerance")))
-    ptol = _num(s.get("position_tolerance", tol))
-    half = 0.5 * tol
     feats: dict[str, float] = {}
-    fails: list[str] = []
     for h in d.get("holes", []):
         feats[f"{h['name']}_position_mm"] = _num(h.get("deviation"))
-        if h.get("missing"):
-            fails.append(f"{h['name']} missing on the scan")
-        elif not h.get("pass"):
-            fails.append(f"{h['name']} position {_num(h.get('deviation')):.3f} mm > {0.5 * ptol:.3f}")
     for z in d.get("contours", []):
         for k in ("median", "min", "max"):
             feats[f"{z['name']}_{k}_mm"] = _num(z.get(k))
-        if not z.get("pass"):
-            worst = max((abs(_num(z.get(k))) for k in ("min", "max")), default=float("nan"))
-            fails.append(f"zone {z['name']} reaches {worst:.3f} mm > {half:.3f}" if math.isfinite(worst)
-                         else f"zone {z['name']} has no measured point")
-    lo, hi = _num(s.get("min")), _num(s.get("max"))
     for k in ("mean", "std", "rms", "min", "max"):
         feats[f"surface_{k}_mm"] = _num(s.get(k))
-    feats["surface_absmax_mm"] = max(abs(lo), abs(hi))
-    regions = d.get("defect_regions", [])
-    feats["regions"] = float(len(regions))
-    bad_regions = [r for r in regions if math.isfinite(_num(r.get("peak_deviation")))
-                   and abs(_num(r.get("peak_deviation"))) > half]
-    if bad_regions:
-        fails.append(f"{len(bad_regions)} defect region(s) beyond {half:.3f} mm")
-    if feats["surface_absmax_mm"] > half:
-        fails.append(f"surface reaches {feats['surface_absmax_mm']:.3f} mm > {half:.3f}")
-    return feats, fails, "FAIL" if fails else "PASS"
+    feats["surface_absmax_mm"] = surface_absmax(s)
+    feats["regions"] = float(len(d.get("defect_regions", [])))
+    v = result_verdict(d)
+    return feats, v.failures, v.word
 
 
 def part_result(spec: PartSpec, outdir: Path, status: str, d: dict[str, Any]) -> PartResult:

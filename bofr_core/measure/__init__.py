@@ -33,6 +33,7 @@ from .deviation import OVERHANG_RATIO, SurfaceDeviation, surface_deviation
 from .holes import CircleFit, HoleResult, NominalHole, fit_circle_2d, fit_circle_3d, measure_holes
 from .outliers import DefectRegion, defect_regions, generalized_esd
 from .report import DefectReport, identify_defects
+from .verdict import FeatureCheck, PartVerdict, inspection_verdict, judge, result_verdict
 
 __all__ = [
     "DEFAULT_CORNER_ANGLE_DEG",
@@ -43,8 +44,10 @@ __all__ = [
     "ContourProfile",
     "DefectRegion",
     "DefectReport",
+    "FeatureCheck",
     "HoleResult",
     "NominalHole",
+    "PartVerdict",
     "SurfaceDeviation",
     "Zone",
     "ZoneResult",
@@ -56,8 +59,11 @@ __all__ = [
     "fit_circle_3d",
     "generalized_esd",
     "identify_defects",
+    "inspection_verdict",
+    "judge",
     "measure_contour",
     "measure_holes",
     "outer_loop",
+    "result_verdict",
     "surface_deviation",
 ]

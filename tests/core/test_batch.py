@@ -110,12 +110,100 @@ def test_local_cluster_batch_then_rerun_skips(parts, tmp_path):
 
     stamps = [(out / s / "result.json").stat().st_mtime_ns for s in ("sn001", "sn002", "sn003")]
     assert main(["batch", str(parts["cad"]), *map(str, scans), "-o", str(out), "--evals", "1", "--workers", "1",
-                 "--quiet"]) == 0
+                 "--quiet"]) == 3  # sn900 still cannot be inspected
     b2 = load_batch(out)
     assert [p.status for p in b2.parts] == ["skipped"] * 3 + ["failed"]
     assert [p.features for p in b2.parts[:3]] == [p.features for p in b.parts[:3]]
     assert [(out / s / "result.json").stat().st_mtime_ns for s in ("sn001", "sn002", "sn003")] == stamps
     assert (out / "trend.pdf").stat().st_size > 10_000 and (out / "trend.html").is_file()
+
+
+def test_a_part_that_cannot_be_inspected_exits_3_and_the_verdicts_are_the_reports(parts, tmp_path, capsys):
+    """Exit codes of ``bofr batch`` (0 all inspected, whatever the verdicts; 3 some part could not be);
+    the summary's verdict is the report's on the same inspection, passing and failing."""
+    from bofr_core.cli import EXIT_NOT_INSPECTED, main
+    from bofr_core.session import load_inspection
+    from bofr_report.tables import verdict
+
+    d = tmp_path / "scans"
+    d.mkdir()
+    write_mesh(d / "good.ply", plate(4.0, sag=1.5, noise=0.005, seed=3))
+    write_mesh(d / "moved.ply", plate(4.0, shift=1.0, sag=1.5, noise=0.005, seed=4))  # H1 1 mm off: FAIL
+    (d / "broken.ply").write_bytes(parts["bad"].read_bytes())
+    out = tmp_path / "lot"
+    argv = ["batch", str(parts["cad"]), "-o", str(out), "--evals", "1", "--workers", "1"]
+    code = main(argv + [str(d)])
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert code == EXIT_NOT_INSPECTED == 3
+    assert last.startswith("3 parts: 1 passed, 1 failed, 1 could not be inspected (0 already complete)"), last
+    rows = {r["serial"]: r for r in csv.DictReader(ln for ln in (out / "summary.csv").read_text().splitlines()
+                                                    if not ln.startswith("#"))}
+    assert rows["broken"]["verdict"] == "ERROR" and rows["broken"]["status"] == "failed"
+    assert "broken.ply" in rows["broken"]["error"] and rows["broken"]["H1_position_mm"] == ""
+    assert (rows["good"]["verdict"], rows["moved"]["verdict"]) == ("PASS", "FAIL")
+    assert "H1 position" in rows["moved"]["failures"] and float(rows["moved"]["H1_position_mm"]) > 0.5
+    for s in ("good", "moved"):  # the other parts are complete, and their report says the same
+        assert (out / s / "result.json").is_file() and (out / s / "members.npz").is_file()
+        part = next(p for p in load_batch(out).parts if p.serial == s)
+        v = verdict(load_inspection(out / s))
+        assert v.word == part.verdict == rows[s]["verdict"] and (v.n_out > 0) == bool(part.failures)
+    assert (out / "trend.pdf").is_file() and (out / "trend.html").is_file()
+    # every part inspected (the failing one is a result, not an error): exit 0, the parts already complete
+    assert main(argv + [str(d / "good.ply"), str(d / "moved.ply")]) == 0
+    assert capsys.readouterr().out.strip().splitlines()[-1].startswith(
+        "2 parts: 1 passed, 1 failed, 0 could not be inspected (2 already complete)")
+    # bad input of the whole batch: the usual code 2
+    assert main(argv + [str(d / "nothing.ply")]) == 2
+
+
+def test_summary_and_report_verdicts_agree_on_a_tighter_tolerance(parts, tmp_path):
+    """The one rule (bofr_core.measure.verdict) on the saved result and on the inspection."""
+    import dataclasses
+
+    from bofr_core.batch import part_features
+    from bofr_core.files import to_json
+    from bofr_core.measure import inspection_verdict, result_verdict
+    from bofr_core.pipeline import run_inspection
+    from bofr_core.session import result_dict
+    from bofr_report.tables import verdict
+
+    insp = run_inspection(parts["cad"], parts["scans"][2], InspectionSettings(evals=1, seed=0, workers=1))
+    words = []
+    for tol in (1.0, 0.02):  # passes; then the surface (and maybe more) is out of tolerance
+        tight = dataclasses.replace(insp, settings=dataclasses.replace(insp.settings, tolerance=tol))
+        d = json.loads(to_json(result_dict(tight)))  # as saved in result.json
+        _, fails, word = part_features(d)
+        v = verdict(tight)
+        assert word == v.word and bool(fails) == (v.n_out > 0)
+        assert result_verdict(d) == inspection_verdict(insp.defects, tol)  # every check, count and sentence
+        words.append(word)
+    assert words == ["PASS", "FAIL"] and any(f.startswith("surface reaches") for f in fails)
+
+
+def test_a_finished_task_whose_notification_is_lost_is_read_from_its_folder(tmp_path, monkeypatch):
+    """The last resort of the batch's wait (dask/distributed#6074): a future that never says it is
+    done, of a task the scheduler holds finished, is taken from the part's own folder."""
+    import bofr_core.batch as bb
+
+    class Future:
+        def __init__(self, key):
+            self.key = key
+
+        def done(self):
+            return False  # the lost notification
+
+    class Client:
+        def run_on_scheduler(self, fn, keys):
+            return {"a": "memory", "b": "processing"}
+
+    monkeypatch.setattr(bb, "POLL_S", 0.0)
+    a, b = Future("a"), Future("b")
+    gen = bb._completed(Client(), [a, b], None)
+    assert next(gen) == (a, True)  # b is still running: not yielded
+    (tmp_path / "error.json").write_text(json.dumps({"error": "InputError: scan x.ply: corrupt"}))
+    assert bb._outcome_on_disk(tmp_path) == {"status": "failed", "error": "InputError: scan x.ply: corrupt",
+                                             "wall_s": pytest.approx(float("nan"), nan_ok=True)}
+    assert "neither" in bb._outcome_on_disk(tmp_path / "none")["error"]
 
 
 def _spawn(args, log):
