@@ -9,7 +9,8 @@ lengths in mm, ``tol`` the profile tolerance range:
 * a **hole** fails when it is missing on the scan or out of its position
   zone (:attr:`~bofr_core.measure.holes.HoleResult.passed`, ISO 1101);
 * a **contour zone** when :attr:`~bofr_core.measure.contours.ZoneResult.passed`
-  is False (some ``|dev| > tol / 2``, or no point measured it);
+  is False (some ``|dev| > tol / 2``, or the zone was not measured: an
+  occlusion or exclusion cut the scan's edge along it, so it cannot be accepted);
 * a **defect region** when its ``|peak deviation| > tol / 2``;
 * the **surface profile** when any vertex has ``|deviation| > tol / 2``.
 
@@ -46,6 +47,7 @@ class ZoneOutcome(NamedTuple):
     passed: bool
     min: float
     max: float
+    status: str = "measured"  # "not measured" when an occlusion or exclusion cut the scan's edge there
 
 
 @dataclass(frozen=True)
@@ -147,8 +149,13 @@ def judge(holes: Sequence[HoleOutcome], zones: Sequence[ZoneOutcome], region_pea
     for z in zones:
         if not z.passed:
             worst = max(abs(_num(z.min)), abs(_num(z.max)))
-            zone_fails.append(f"zone {z.name} reaches {worst:.3f} mm > {half:.3f}" if math.isfinite(worst)
-                              else f"zone {z.name} has no measured point")
+            if z.status == "not measured":  # not a deviation: the scan does not show this edge
+                zone_fails.append(f"zone {z.name} not measured (the scan's edge is cut there: occlusion or "
+                                  "exclusion)")
+            elif math.isfinite(worst):
+                zone_fails.append(f"zone {z.name} reaches {worst:.3f} mm > {half:.3f}")
+            else:
+                zone_fails.append(f"zone {z.name} has no measured point")
     n_regions = sum(region_out_of_tolerance(_num(p), tol) for p in region_peaks)
     absmax = _num(surface_absmax)
     surface_out = bool(math.isfinite(absmax) and absmax > half)
@@ -179,7 +186,8 @@ def inspection_verdict(defects: DefectReport, tolerance: Optional[float] = None)
     dev = np.asarray(defects.deviation, dtype=np.float64)
     return judge(
         [HoleOutcome(h.name, bool(h.passed), bool(h.missing), float(h.deviation)) for h in defects.holes],
-        [ZoneOutcome(z.name, bool(z.passed), float(z.min), float(z.max)) for z in defects.contours],
+        [ZoneOutcome(z.name, bool(z.passed), float(z.min), float(z.max), str(getattr(z, "status", "measured")))
+         for z in defects.contours],
         [float(r.peak_deviation) for r in defects.regions],
         float(np.max(np.abs(dev))) if dev.size else float("nan"),
         float(defects.tolerance if tolerance is None else tolerance), float(defects.position_tolerance))
@@ -198,8 +206,8 @@ def result_verdict(d: Mapping[str, Any]) -> PartVerdict:
     return judge(
         [HoleOutcome(h["name"], bool(h.get("pass")), bool(h.get("missing")), _num(h.get("deviation")))
          for h in d.get("holes", [])],
-        [ZoneOutcome(z["name"], bool(z.get("pass")), _num(z.get("min")), _num(z.get("max")))
-         for z in d.get("contours", [])],
+        [ZoneOutcome(z["name"], bool(z.get("pass")), _num(z.get("min")), _num(z.get("max")),
+                     str(z.get("status") or "measured")) for z in d.get("contours", [])],
         [_num(r.get("peak_deviation")) for r in d.get("defect_regions", [])],
         surface_absmax(s), tol, ptol)
 

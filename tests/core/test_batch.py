@@ -283,3 +283,18 @@ def test_real_scheduler_survives_a_killed_worker(parts, tmp_path, dask_cluster):
     rows = [ln for ln in (out / "summary.csv").read_text().splitlines() if not ln.startswith("#")]
     assert len(rows) == 5
     assert all((out / f"P{i}" / "result.json").is_file() for i in range(4))  # the killed part's too
+
+
+def test_a_zone_under_an_occlusion_fails_as_not_measured_not_as_a_deviation():
+    from bofr_core.measure.verdict import HoleOutcome, ZoneOutcome, judge, result_verdict
+
+    zones = [ZoneOutcome("E1", False, 0.01, 0.02, "not measured"), ZoneOutcome("E2", True, -0.1, 0.1)]
+    v = judge([HoleOutcome("H1", True, False, 0.1)], zones, [], 0.2, 1.0, 1.0)
+    assert v.word == "FAIL"
+    assert v.failures == ["zone E1 not measured (the scan's edge is cut there: occlusion or exclusion)"]
+    # the same from a saved result.json
+    doc = {"settings": {"tolerance": 1.0}, "surface": {"min": -0.2, "max": 0.2},
+           "holes": [{"name": "H1", "pass": True, "deviation": 0.1}],
+           "contours": [{"name": "E1", "pass": False, "min": 0.01, "max": 0.02, "status": "not measured"},
+                        {"name": "E2", "pass": True, "min": -0.1, "max": 0.1, "status": "measured"}]}
+    assert result_verdict(doc).failures == v.failures
