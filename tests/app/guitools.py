@@ -5,7 +5,7 @@ import multiprocessing
 import time
 from pathlib import Path
 
-from PySide6.QtCore import QElapsedTimer, QTimer
+from PySide6.QtCore import QElapsedTimer, QPoint, Qt, QTimer
 from PySide6.QtWidgets import QApplication
 
 from app import worker
@@ -13,6 +13,18 @@ from app.main import dispose
 from bofr_core import pipeline
 
 LONG = 120_000  # ms: generous timeout of a small run on a loaded 2-core machine
+
+
+def click_3d(qtbot, scene, point) -> None:
+    """A left click (press and release, no drag) on the 3D view over a 3D point."""
+    scene.render_now()
+    x, y = scene.display_position(point)
+    qtbot.mouseClick(scene.plotter, Qt.MouseButton.LeftButton, pos=QPoint(int(round(x)), int(round(y))))
+
+
+def drawn(scene, name) -> bool:
+    """An overlay is in the 3D view (point labels add ``name-points`` and ``name-labels``)."""
+    return any(k == name or k.startswith(name + "-") for k in scene.plotter.actors)
 
 
 def fast_settings(**kw) -> pipeline.InspectionSettings:

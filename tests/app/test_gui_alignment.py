@@ -10,25 +10,14 @@ import json
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QPoint, Qt
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QMessageBox
 
 from app.alignment_panel import alignment_problem, cad_holes, join_alignment, split_alignment
 from app.scene_overlays import DATUM_COLORS, HINTS, RING, RING_LIFT, RING_SEGMENTS
 from bofr_core.io import write_mesh
 from bofr_core.mesh import Mesh
-from guitools import LONG, open_inputs, wait_idle
-
-
-def click_3d(qtbot, scene, point):
-    """A left click (press and release, no drag) on the 3D view over a 3D point."""
-    scene.render_now()
-    x, y = scene.display_position(point)
-    qtbot.mouseClick(scene.plotter, Qt.MouseButton.LeftButton, pos=QPoint(int(round(x)), int(round(y))))
-
-
-def drawn(scene, name):
-    return any(k == name or k.startswith(name + "-") for k in scene.plotter.actors)
+from guitools import LONG, click_3d, drawn, open_inputs, wait_idle
 
 
 def label_texts(scene, name):

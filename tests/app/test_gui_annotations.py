@@ -11,7 +11,7 @@ import pytest
 from PySide6.QtCore import QPoint, Qt
 
 from bofr_core.measure.colour_scale import surface_scale, tolerance_scale
-from guitools import wait_idle
+from guitools import click_3d, drawn, wait_idle
 
 VALUES = np.r_[np.linspace(-1.2, 1.2, 97), np.linspace(-0.05, 0.05, 101), 0.25, -0.75, np.nan]
 
@@ -23,18 +23,6 @@ def shown(window, qtbot, core_inspection):
     window.scene.view_top()
     window.scene.render_now()
     return window
-
-
-def click_3d(qtbot, scene, point):
-    """A left click (press and release, no drag) on the 3D view over a 3D point."""
-    scene.render_now()
-    x, y = scene.display_position(point)
-    qtbot.mouseClick(scene.plotter, Qt.MouseButton.LeftButton, pos=QPoint(int(round(x)), int(round(y))))
-
-
-def drawn(scene, name):
-    """An overlay is in the 3D view (point labels add ``name-points`` and ``name-labels``)."""
-    return any(k == name or k.startswith(name + "-") for k in scene.plotter.actors)
 
 
 def report_actor_lut(monkeypatch, insp, ann):
