@@ -4,7 +4,8 @@
 Runs ``bofr inspect``'s pipeline (the method's default budget, or ``--evals``)
 on a virtual case (``--case A1``: 4,026 scan / 1,134 CAD vertices; ``D``:
 11,048 / 2,878; ``CASE-subN``: the case's scan subdivided to about N
-vertices) end to end -- reading, alignment, search, refinement, defects,
+vertices; ``flat``: the issue's held-out flat panel, 4,968 / 1,601, see
+:func:`build_flat`) end to end -- reading, alignment, search, refinement, defects,
 writing the outputs -- each run in a fresh process (Python start-up
 included), and prints the wall time and where it went.
 
@@ -21,13 +22,16 @@ the CPU model. ``--variants`` (comma separated):
 * ``budget20``: the current code with 20 evaluations;
 * ``damping1``: the current code with the sheet registrar's old initial
   damping (1.0);
-* ``workers1``: one process (no parallel blocks).
+* ``workers1``: one process (no parallel blocks);
+* ``path:DIR``: the code in the folder DIR (one holding ``bofr_core``),
+  e.g. a copy of the tree with one's own files as they were before a change.
 
 Usage::
 
     python benchmarks/inspect_speed.py --method sheet --case A1 --repeat 5
     python benchmarks/inspect_speed.py --case D --variants current,head --repeat 3
     python benchmarks/inspect_speed.py --method bofr2 --repeat 5   # issue 3 target: <= 15 s
+    python benchmarks/inspect_speed.py --method bofr2 --evals 50 --case flat --variants current,head --repeat 3
 
 Every run of a variant must give identical evaluations. Writes
 ``benchmarks/results/inspect_speed_<method>_<case>.json`` (``_ab`` added
@@ -82,7 +86,7 @@ def child(a: argparse.Namespace) -> None:
     except ImportError:  # older trees kept it in the pipeline
         from bofr_core.pipeline import write_outputs
     import_s = time.perf_counter() - t_imp
-    if a.variant != "head":
+    if a.variant != "head" and not a.variant.startswith("path:"):
         _apply_variant(a.variant, a)
     from profile_default import cpu_seconds
 
@@ -104,6 +108,35 @@ def child(a: argparse.Namespace) -> None:
         "load_average": list(load0), "cpu_s": cpu_seconds(),
         "fingerprint": [(e.params, e.hausdorff, e.strain) for e in ev],
     }, default=float))
+
+
+# The held-out flat panel of issue 11 (4,967 / 1,601 vertices there): not one of
+# the synthetic cases, so it is built here from the flat design ``R`` (the A
+# panel's 480 x 350 mm outline, 18 mm of sag between supports at 20 % and 80 %,
+# its own holes, zones and dents; no scan conditions) with these vertex targets,
+# which give 4,968 scan / 1,601 CAD vertices (the nearest the mesher reaches).
+FLAT_TARGETS = (4969, 1605)
+
+
+def build_flat(directory: Path) -> dict:
+    """Write the held-out flat panel (:data:`FLAT_TARGETS`) to ``directory``; its sizes."""
+    import dataclasses
+
+    from bofr_core.synthetic import assembly, write_case
+    from bofr_core.synthetic.conditions import ScanConditions
+
+    get_design, resolve_case = assembly.get_design, assembly.resolve_case
+    ns, nc = FLAT_TARGETS
+    assembly.get_design = lambda n: (dataclasses.replace(get_design("R"), name="flat", n_scan=ns, n_cad=nc)
+                                     if n == "flat" else get_design(n))
+    assembly.resolve_case = lambda n: ("flat", ScanConditions()) if n == "flat" else resolve_case(n)
+    try:
+        case = assembly.make_case("flat")
+    finally:
+        assembly.get_design, assembly.resolve_case = get_design, resolve_case
+    paths = write_case(case, directory)
+    return {"cad": str(paths["cad"]), "scan": str(paths["scan"]), "n_scan": case.scan.n_vertices,
+            "n_scan_faces": case.scan.n_faces, "n_cad": case.cad.n_vertices}
 
 
 def _head_tree(tmp: Path) -> Path:
@@ -131,20 +164,23 @@ def main() -> None:
     if a is None:
         return
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
-    bad = [v for v in variants if v not in VARIANTS]
+    bad = [v for v in variants if v not in VARIANTS and not v.startswith("path:")]
     if bad:
         ap.error(f"unknown variant(s) {bad}: choose from {', '.join(VARIANTS)}")
     cpu = cpu_model()
     print(f"CPU: {cpu}, {os.cpu_count()} cores; load average {[round(x, 2) for x in os.getloadavg()]}", flush=True)
     runs: dict[str, list[dict]] = {v: [] for v in variants}
     with tempfile.TemporaryDirectory() as tmp:
-        case = build_case(a.case, Path(tmp) / "case")
+        case = build_flat(Path(tmp) / "case") if a.case == "flat" else build_case(a.case, Path(tmp) / "case")
         roots = {v: str(ROOT) for v in variants}
         if "head" in variants:
             roots["head"] = str(_head_tree(Path(tmp)))
+        for v in variants:
+            if v.startswith("path:"):
+                roots[v] = str(Path(v[5:]).resolve())
         for k in range(max(1, a.repeat)):
             for v in variants:
-                out = Path(tmp) / f"{v}-{k}.json"
+                out = Path(tmp) / f"variant{variants.index(v)}-{k}.json"
                 cmd = [sys.executable, __file__, "--child-out", str(out), "--variant", v, "--code-root", roots[v],
                        "--cad", case["cad"], "--scan", case["scan"], "--method", a.method,
                        "--workers", str(a.workers)]
@@ -155,7 +191,7 @@ def main() -> None:
                 r = json.loads(out.read_text())
                 r["wall_s"] = time.perf_counter() - t0
                 runs[v].append(r)
-                print(f"  repeat {k + 1} {v:9s}: {r['wall_s']:6.2f} s wall, {r['cpu_s']:5.1f} s CPU "
+                print(f"  repeat {k + 1} {v[:24]:9s}: {r['wall_s']:6.2f} s wall, {r['cpu_s']:5.1f} s CPU "
                       f"({r['evaluations']} evaluations, "
                       f"{r['iterations_sum']} iterations), load {[round(x, 2) for x in r['load_average']]}",
                       flush=True)
@@ -188,7 +224,10 @@ def main() -> None:
             if v != "current":
                 ratio = result["variants"][v]["wall_s_median"] / base
                 result["variants"][v]["ratio_to_current"] = ratio
-                print(f"  {v} / current: {ratio:.2f}x (same run, interleaved)")
+                same = runs[v][0]["fingerprint"] == runs["current"][0]["fingerprint"]
+                result["variants"][v]["same_evaluations_as_current"] = same
+                print(f"  {v} / current: {ratio:.2f}x (same run, interleaved); "
+                      f"{'same' if same else 'different'} evaluations")
     res = ROOT / "benchmarks" / "results"
     res.mkdir(parents=True, exist_ok=True)
     name = f"inspect_speed_{a.method}_{a.case}" + ("_ab" if len(variants) > 1 else "")

@@ -4,11 +4,14 @@
 ``P1``, ``Pt1``, ``PX`` and the log-likelihood term of a CPD E-step without
 forming ``P``: dense tiles in a compact spatial order (exponents clipped
 before ``exp``), truncated to the tiles within a radius once ``sigma`` is
-small, or a KD-tree pair list kept as a Verlet list. Measurements behind
-every constant: docs/registration-cpd.md ("Speed").
+small, or a KD-tree pair list kept as a Verlet list. What the runs on one
+scan and CAD share (the CAD side, the row order, the first E-step) lives in
+an :class:`EStepCache`. Measurements behind every constant:
+docs/registration-cpd.md ("Speed").
 """
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -87,6 +90,83 @@ def _compact_order(X: np.ndarray, size: int) -> np.ndarray:
     return order
 
 
+class EStepCache:
+    """What every E-step of the runs on one fixed set and one initial moving set shares.
+
+    The fixed (CAD) side of the tiles -- compact column order, sorted
+    coordinates, chunk boxes, the KD-tree -- and the compact row order of the
+    initial moving points depend only on the two point sets, and the first
+    E-step of every run (at the initial moving points and ``sigma2_init``)
+    only on them and the outlier constant ``c``: the search's evaluations
+    share all of it, so it is built once (before the worker processes fork)
+    and the first E-step is memoised. A memoised result is the very one the
+    E-step computed (read-only arrays), so sharing changes no bit.
+
+    Parameters
+    ----------
+    X : ndarray, shape (N, 3)
+        Fixed points, normalised.
+    Y : ndarray, shape (M, 3), or int
+        Initial moving points, normalised; or only their number M (a run's
+        own, unshared geometry: the row order is then taken from the first
+        moving points the E-step sees).
+    """
+
+    def __init__(self, X: np.ndarray, Y: "np.ndarray | int") -> None:
+        M, N = (Y, len(X)) if isinstance(Y, (int, np.integer)) else (len(Y), len(X))
+        self.X = X
+        self.N, self.M = N, M
+        self.fingerprint = "" if isinstance(Y, (int, np.integer)) else _fingerprint(X, Y)
+        # Columns per chunk: ~_CHUNK_ENTRIES entries (L2 resident), at least 16,
+        # never more than _MAX_CHUNK_BYTES of float64.
+        nb = max(16, _CHUNK_ENTRIES // max(M, 1))
+        nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * max(M, 1))), max(N, 1))
+        self.nb = int(nb)
+        self.col_order = _compact_order(X, self.nb)
+        self.Xs = np.ascontiguousarray(X[self.col_order])
+        self.xxs = (self.Xs * self.Xs).sum(axis=1)
+        self.XR = np.c_[np.ones(N), self.Xs]          # [1, x] per sorted fixed point, (N, 4)
+        self.starts = list(range(0, N, self.nb))
+        self.col_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.col_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in self.starts]).reshape(-1, 3)
+        self.rb = _ROW_BLOCK
+        # The moving points deform smoothly, so an order that is compact for
+        # the initial ones stays compact for the run.
+        self.row_order = None if isinstance(Y, (int, np.integer)) else _compact_order(Y, self.rb)
+        self._tree: Optional[cKDTree] = None
+        self._first: dict[tuple, tuple[EStepResult, float]] = {}
+
+    @property
+    def tree(self) -> cKDTree:
+        """KD-tree of the fixed points (built on first use)."""
+        if self._tree is None:
+            self._tree = cKDTree(self.X)
+        return self._tree
+
+    def matches(self, X: np.ndarray, Y: np.ndarray) -> bool:
+        """True if built for these normalised fixed and initial moving points."""
+        return (bool(self.fingerprint) and len(X) == self.N and len(Y) == self.M
+                and _fingerprint(X, Y) == self.fingerprint)
+
+    def first(self, key: tuple) -> Optional[tuple[EStepResult, float]]:
+        """The memoised first E-step ``(result, dense fraction)`` for ``key``, or None."""
+        return self._first.get(key)
+
+    def remember(self, key: tuple, e: EStepResult, fraction: float) -> None:
+        """Memoise a first E-step (its arrays are made read-only: runs share them)."""
+        for a in e[:3]:
+            a.flags.writeable = False
+        self._first.setdefault(key, (e, fraction))
+
+
+def _fingerprint(X: np.ndarray, Y: np.ndarray) -> str:
+    h = hashlib.blake2b(digest_size=16)
+    for a in (X, Y):
+        h.update(np.int64(len(a)).tobytes())
+        h.update(np.ascontiguousarray(a, dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
 class _EStep:
     """P1, Pt1, PX and the log-likelihood term without forming P.
 
@@ -98,31 +178,21 @@ class _EStep:
     truncation radius ``r``, a chunk only takes the row blocks whose bounding
     box is within ``r`` of its own (a superset of the pairs within ``r``).
     Sparse path: KD-tree pairs within the truncation radius, sums by bincount.
+    ``cache`` (an :class:`EStepCache` of the same points) supplies the fixed
+    side, the row order and the memoised first E-step instead of building them.
     """
 
     def __init__(self, X: np.ndarray, M: int, truncation: Optional[float],
-                 pool: Optional[ThreadPoolExecutor] = None) -> None:
+                 pool: Optional[ThreadPoolExecutor] = None, cache: Optional[EStepCache] = None) -> None:
         self.X = X
         self._pool = pool
         self._local = threading.local()
         self.N = len(X)
         self.M = M
         self.truncation = truncation
-        self._tree: Optional[cKDTree] = None
-        # Columns per chunk: ~_CHUNK_ENTRIES entries (L2 resident), at least 16,
-        # never more than _MAX_CHUNK_BYTES of float64.
-        nb = max(16, _CHUNK_ENTRIES // max(M, 1))
-        nb = min(nb, max(1, _MAX_CHUNK_BYTES // (8 * max(M, 1))), max(self.N, 1))
-        self.nb = int(nb)
-        self.col_order = _compact_order(X, self.nb)
-        self.Xs = np.ascontiguousarray(X[self.col_order])
-        self.xxs = (self.Xs * self.Xs).sum(axis=1)
-        self.XR = np.c_[np.ones(self.N), self.Xs]          # [1, x] per sorted fixed point, (N, 4)
-        self.starts = list(range(0, self.N, self.nb))
-        self.col_lo = np.array([self.Xs[j:j + self.nb].min(axis=0) for j in self.starts]).reshape(-1, 3)
-        self.col_hi = np.array([self.Xs[j:j + self.nb].max(axis=0) for j in self.starts]).reshape(-1, 3)
-        self.rb = _ROW_BLOCK
-        self.row_order: Optional[np.ndarray] = None        # set from the first moving points seen
+        self.cache = cache if cache is not None else EStepCache(X, M)   # a run's own: nothing shared
+        for name in ("nb", "col_order", "Xs", "xxs", "XR", "starts", "col_lo", "col_hi", "rb", "row_order"):
+            setattr(self, name, getattr(self.cache, name))
         self.row_starts = np.arange(0, M, self.rb)
         self._row_ranges = [np.arange(i, min(M, i + self.rb)) for i in self.row_starts]
         self._ones = np.ones(M)
@@ -132,11 +202,26 @@ class _EStep:
         self._pairs: Optional[tuple] = None   # (T0, r_list, i, j, X[j]): the kept pair list
         self.dense_fraction: list[float] = []   # share of the M x N entries each dense E-step computed
 
+    def use_pool(self, pool: Optional[ThreadPoolExecutor]) -> None:
+        """The thread pool (or None) for the next E-steps; it changes no bit of the result."""
+        self._pool = pool
+
+    def first(self, T: np.ndarray, sigma2: float, c: float) -> EStepResult:
+        """The run's first E-step, at the cache's initial moving points ``T``: memoised in the cache."""
+        key = (float(sigma2), float(c), self.truncation)
+        hit = self.cache.first(key)
+        if hit is not None:
+            self.dense_fraction.append(hit[1])
+            return hit[0]
+        n_sparse = self.sparse_used
+        e = self(T, sigma2, c)
+        if self.cache.fingerprint and self.sparse_used == n_sparse:   # shared, dense path: no state to share
+            self.cache.remember(key, e, self.dense_fraction[-1])
+        return e
+
     @property
     def tree(self) -> cKDTree:
-        if self._tree is None:
-            self._tree = cKDTree(self.X)
-        return self._tree
+        return self.cache.tree
 
     def __call__(self, T: np.ndarray, sigma2: float, c: float) -> EStepResult:
         """The E-step at moving points ``T`` (M, 3): P1 (M,), Pt1 (N,), PX (M, 3), sum_n log(den_n)."""
@@ -189,7 +274,7 @@ class _EStep:
             # The moving points deform smoothly, so an order that is compact for
             # the first ones stays compact for the run.
             self.row_order = _compact_order(T, self.rb)
-        return T[self.row_order]
+        return np.take(T, self.row_order, axis=0)   # np.take: the same rows, 2-3x faster than T[order]
 
     def _dense(self, Tp: np.ndarray, sigma2: float, c: float, tiles: tuple) -> EStepResult:
         """The dense path on row-sorted points ``Tp`` with :meth:`_tiles`' ``tiles``."""
@@ -279,7 +364,7 @@ class _EStep:
         j1 = min(self.N, j0 + self.nb)
         w = j1 - j0
         sel = rows[i]
-        Tr = Ta if sel is None else Ta[sel]
+        Tr = Ta if sel is None else np.take(Ta, sel, axis=0)
         A = self._buffer(len(Tr) * w).reshape(len(Tr), w)
         np.dot(Tr, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
         if c <= _TINY_C:
@@ -319,14 +404,15 @@ class _EStep:
             j = pairs["j"].astype(np.intp)
             self._pairs = (T.copy(), r_list, i, j, np.ascontiguousarray(self.X[j]))
         _, _, i, j, Xj = self._pairs
-        d = T[i] - Xj
+        d = np.take(T, i, axis=0)
+        d -= Xj
         d2 = np.einsum("ij,ij->i", d, d)
         e = np.exp(d2 * (-0.5 / sigma2))
         e[d2 > r * r] = 0.0     # exact zeros: the sums equal those over the pairs within r
         se = np.bincount(j, weights=e, minlength=N)
         den = se + c
         rr = 1.0 / den
-        p = e * rr[j]
+        p = e * np.take(rr, j)
         P1 = np.bincount(i, weights=p, minlength=M)
         PX = np.empty((M, 3))
         for dim in range(3):

@@ -13,14 +13,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, NamedTuple, Optional
+from typing import Any, Callable, NamedTuple, Optional
 
 import numpy as np
 
 from ..errors import ConvergenceError, InputError
 from ..progress import CancelToken, Progress, ProgressCallback, check, emit
 from ._cpd_common import _D, _as_points, _blas_threads, _check_int, _check_real
-from ._cpd_estep import EStepResult, _chunk_pool, _EStep, _outlier_c
+from ._cpd_estep import EStepCache, EStepResult, _chunk_pool, _EStep, _outlier_c
 from ._cpd_kernel import (
     DEFAULT_KERNEL_LEAK,
     DEFAULT_KERNEL_TOL,
@@ -39,6 +39,8 @@ __all__ = [
     "CPDResult",
     "nonrigid_cpd",
     "kernel_for",
+    "EStepCache",
+    "estep_cache_for",
     "SIGMA2_FLOOR",
     "DEFAULT_KERNEL_TOL",
     "DEFAULT_MAX_RANK",
@@ -248,7 +250,9 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
                  cancel: Optional[CancelToken] = None, kernel_tol: float = DEFAULT_KERNEL_TOL,
                  kernel_leak: Optional[float] = DEFAULT_KERNEL_LEAK,
                  truncation: Optional[float] = DEFAULT_TRUNCATION,
-                 blas_threads: Optional[int] = 1, threads: int = 1) -> CPDResult:
+                 blas_threads: Optional[int] = 1, threads: int = 1,
+                 estep_cache: Optional[EStepCache] = None,
+                 thread_budget: Optional[Callable[[], int]] = None) -> CPDResult:
     """Nonrigid CPD of ``moving`` (SCAN, GMM centroids) onto ``fixed`` (CAD, data).
 
     Parameters
@@ -296,6 +300,15 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
         Python threads sharing the dense E-step's column chunks (numpy releases
         the GIL in them). The chunks and the order they are summed in do not
         depend on it, so any value gives bit-identical results.
+    estep_cache : EStepCache, optional
+        What the runs on these points share (see :func:`estep_cache_for`):
+        the fixed side of the E-step, its row order and the memoised first
+        E-step. Must match the points (else InputError); changes no bit.
+    thread_budget : callable, optional
+        Called before every iteration: how many threads the run may use now
+        (e.g. more once the search's other workers went idle). The pool of
+        ``threads`` is used in that iteration only when it returns more than
+        1; results do not depend on it.
 
     Returns
     -------
@@ -306,7 +319,7 @@ def nonrigid_cpd(moving: Any, fixed: Any, lam: float = 2.0, beta: float = 2.0, w
     threads = _check_int("threads", threads, 1)
     with _blas_threads(blas_threads), _chunk_pool(threads) as pool:
         return _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, progress, cancel,
-                             kernel_tol, kernel_leak, truncation, pool)
+                             kernel_tol, kernel_leak, truncation, pool, estep_cache, thread_budget)
 
 
 def _checked_inputs(lam: Any, beta: Any, moving: Any, fixed: Any, w: Any, max_iter: Any, tol: Any,
@@ -329,7 +342,7 @@ def _checked_inputs(lam: Any, beta: Any, moving: Any, fixed: Any, w: Any, max_it
 
 
 def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, progress, cancel, kernel_tol,
-                  kernel_leak, truncation, pool=None) -> CPDResult:
+                  kernel_leak, truncation, pool=None, estep_cache=None, thread_budget=None) -> CPDResult:
     """The EM driver of :func:`nonrigid_cpd` (BLAS limit and thread pool already set up)."""
     t0 = time.perf_counter()
     lam, beta, w, max_iter, tol, truncation, norm, Y, X = _checked_inputs(lam, beta, moving, fixed, w, max_iter,
@@ -348,9 +361,12 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
         raise InputError("kernel: the given KernelFactorization was computed for other moving points "
                          "or another beta; compute it with kernel_for(moving, fixed, beta)")
     U = kernel.U
+    if estep_cache is not None and not (isinstance(estep_cache, EStepCache) and estep_cache.matches(X, Y)):
+        raise InputError("estep_cache: the given EStepCache was built for other points; "
+                         "build it with estep_cache_for(moving, fixed)")
 
     sigma2 = _sigma2_init(X, Y)
-    estep = _EStep(X, M, truncation, pool)
+    estep = _EStep(X, M, truncation, pool, cache=estep_cache)
     T = Y.copy()
     V = np.zeros((U.shape[1], 3))
     objective: list[float] = []
@@ -362,7 +378,11 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
     max_leak = 0.0
     for it in range(1, max_iter + 1):
         check(cancel)
-        e = estep(T, sigma2, _outlier_c(sigma2, w, M, N))
+        # The pool only where the budget allows (another worker idle): no bit depends on it.
+        pool_now = pool if thread_budget is None or pool is None or thread_budget() > 1 else None
+        estep.use_pool(pool_now)
+        c = _outlier_c(sigma2, w, M, N)
+        e = estep.first(T, sigma2, c) if it == 1 else estep(T, sigma2, c)
         L = -e.logden + 0.5 * _D * N * math.log(sigma2) + 0.5 * lam * float(np.einsum("ij,ij->", V, V))
         ntol = abs((L - L_old) / L) if math.isfinite(L_old) and L != 0 else math.inf
         objective.append(L)
@@ -376,7 +396,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
             U = kernel.U
             eye = np.eye(U.shape[1])
         max_leak = max(max_leak, leak)
-        V, T, sigma2 = _m_step(X, Y, U, eye, e, Np, lam, sigma2, pool)
+        V, T, sigma2 = _m_step(X, Y, U, eye, e, Np, lam, sigma2, pool_now)
         if not (math.isfinite(sigma2) and np.all(np.isfinite(V))):
             raise ConvergenceError(f"CPD diverged at iteration {it}: sigma2={sigma2!r}")
         sigma2, reason = _end_of_iteration(progress, it, max_iter, sigma2, L, ntol, tol)
@@ -402,3 +422,31 @@ def kernel_for(moving: Any, fixed: Any, beta: float, *, tol: float = DEFAULT_KER
     norm = Normalization.from_fixed(fixed)
     return KernelFactorization.compute(norm.forward(_as_points("moving", moving)), beta, tol=tol,
                                        max_rank=max_rank, cancel=cancel)
+
+
+def estep_cache_for(moving: Any, fixed: Any, *, w: Optional[float] = 0.1,
+                    truncation: Optional[float] = DEFAULT_TRUNCATION) -> EStepCache:
+    """The :class:`EStepCache` that ``nonrigid_cpd(moving, fixed, estep_cache=...)`` runs share.
+
+    Build it once for a scan and a CAD and pass it to every run: they then
+    skip sorting the points into tiles, building the KD-tree and, for the
+    outlier weight ``w`` and ``truncation`` given here (None: do not
+    precompute), the first E-step, which is the same for every ``lam`` and
+    ``beta`` (it is computed here, so that forked workers inherit it).
+    """
+    norm = Normalization.from_fixed(fixed)
+    Y = norm.forward(_as_points("moving", moving))
+    X = norm.forward(_as_points("fixed", fixed))
+    cache = EStepCache(X, Y)
+    _ = cache.tree  # built now: forked workers inherit it
+    if w is not None:
+        w = _check_real("w (outlier weight)", w, 0.0, 1.0, lo_open=False, hi_open=True)
+        if truncation is not None:
+            truncation = _check_real("truncation", truncation, 0.0, 1.0)
+        sigma2 = _sigma2_init(X, Y)
+        # BLAS as in the runs, so the memoised result is bit for bit theirs; the
+        # chunks on two threads (no bit depends on it): nothing else runs yet.
+        with _blas_threads(1), _chunk_pool(2) as pool:
+            _EStep(X, len(Y), truncation, pool, cache=cache).first(Y.copy(), sigma2,
+                                                                     _outlier_c(sigma2, w, len(Y), len(X)))
+    return cache

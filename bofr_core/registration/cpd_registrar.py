@@ -6,11 +6,13 @@ the pre-aligned SCAN vertices as GMM centroids and the CAD vertices as data,
 behind the :class:`~bofr_core.registration.Registrar` interface. Searched:
 ``lam`` (smoothness strength, large = stiff) and ``beta`` (kernel width in CAD
 RMS radii, large = only broad deformations); the kernel factorisation is
-cached per ``beta``. Details: docs/registration-cpd.md.
+cached per ``beta``, and what every run shares (the E-step's CAD side and
+its first E-step) is built once in :meth:`prepare`. Details:
+docs/registration-cpd.md.
 """
 from __future__ import annotations
 
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 
@@ -19,7 +21,7 @@ from ..mesh import Mesh
 from ..progress import CancelToken, ProgressCallback
 from ..proximity import SurfaceQuery
 from .base import Parameter, RegistrationOutput
-from .cpd import KernelFactorization, Normalization, nonrigid_cpd
+from .cpd import EStepCache, KernelFactorization, Normalization, estep_cache_for, nonrigid_cpd
 
 CPD_PARAMETERS = (
     Parameter("lam", 0.1, 1000.0, 2.0, True, "CPD smoothness strength lambda: larger is stiffer"),
@@ -51,14 +53,22 @@ class CPDRegistrar:
         self._kernels: dict[float, KernelFactorization] = {}
         self._scan: Optional[Mesh] = None
         self._cad_vertices: Optional[np.ndarray] = None
+        self._estep_cache: Optional[EStepCache] = None
 
     def prepare(self, scan: Mesh, cad: Mesh, cad_query: SurfaceQuery) -> None:
-        """Remember the pre-aligned scan and the CAD vertices."""
+        """Remember the pre-aligned scan and the CAD vertices; build what every run shares.
+
+        The E-step's CAD side and the first E-step (the same for every
+        ``lam`` and ``beta``) are computed here, before the search's workers
+        fork, so that they inherit them (about one dense E-step, ~40 ms for
+        4,000 x 1,100 points).
+        """
         self._scan = scan
         self._cad_vertices = cad.vertices
         self._norm = Normalization.from_fixed(cad.vertices)
         self._moving_normalised = self._norm.forward(scan.vertices)
         self._kernels.clear()
+        self._estep_cache = estep_cache_for(scan.vertices, cad.vertices, w=self.w)
 
     def kernel(self, beta: float, cancel: Optional[CancelToken] = None) -> KernelFactorization:
         """The cached kernel factorisation for ``beta``."""
@@ -77,10 +87,13 @@ class CPDRegistrar:
         progress: Optional[ProgressCallback] = None,
         cancel: Optional[CancelToken] = None,
         threads: int = 1,
+        thread_budget: Optional[Callable[[], int]] = None,
     ) -> RegistrationOutput:
         """One nonrigid CPD with ``params = {"lam": ..., "beta": ...}``.
 
         ``threads`` share the dense E-steps; the result does not depend on it.
+        ``thread_budget`` (optional, called every iteration) says how many of
+        them may run now: the search raises it when its other workers are idle.
         There is no ``initial`` keyword on purpose: CPD always starts from the
         scan, and the search warm-starts only registrars that declare it.
 
@@ -95,6 +108,7 @@ class CPDRegistrar:
         res = nonrigid_cpd(
             self._scan.vertices, self._cad_vertices, lam=lam, beta=beta, w=self.w, max_iter=self.max_iter,
             tol=self.tol, kernel=self.kernel(beta, cancel), progress=progress, cancel=cancel, threads=threads,
+            estep_cache=self._estep_cache, thread_budget=thread_budget,
         )
         # The run may have refined its copy of the kernel; the cache keeps the
         # base factorisation on purpose, so that every evaluation's result

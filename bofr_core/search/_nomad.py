@@ -12,7 +12,7 @@ import inspect
 import math
 import pickle
 import time
-from typing import Any, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -179,7 +179,10 @@ class _BlackBox:
         self.strain_limit = strain_limit
         self.warm = warm
         self.takes_threads = _accepts(registrar, "threads")
+        self.takes_budget = self.takes_threads and _accepts(registrar, "thread_budget")
         self.cancel: Optional[CancelToken] = None  # the token workers check
+        self.pending: Any = None  # the pool's count of a block's unfinished jobs (shared memory), if any
+        self.workers = 1
 
     def __call__(
         self,
@@ -189,11 +192,13 @@ class _BlackBox:
         keep_field: str = "always",
         threads: int = 1,
         limits: tuple[Optional[float], Optional[float]] = (None, None),
+        thread_budget: Optional[Callable[[], int]] = None,
     ) -> dict[str, Any]:
         """Register and measure. Exceptions become data: status ``ok``, ``failed`` or ``cancelled``.
 
         ``threads`` is passed to registrars whose ``register`` accepts it (a
-        speed hint: results must not depend on it). ``limits`` are the time
+        speed hint: results must not depend on it), and ``thread_budget`` (how
+        many of them may run now) to those that also accept that. ``limits`` are the time
         guard's ``(seconds, search deadline)``: over them the evaluation
         fails with a ``"time limit: ..."`` error.
         """
@@ -205,6 +210,8 @@ class _BlackBox:
                 kwargs["initial"] = initial
             if threads > 1 and self.takes_threads:
                 kwargs["threads"] = int(threads)
+                if thread_budget is not None and self.takes_budget:
+                    kwargs["thread_budget"] = thread_budget
             out = self.registrar.register(dict(params), **kwargs)
             t_reg = time.perf_counter()
             res["register_seconds"] = t_reg - t0
@@ -215,7 +222,9 @@ class _BlackBox:
                 raise ValueError(f"registrar returned vertices of shape {v.shape}, expected {self.scan.vertices.shape}")
             if not np.all(np.isfinite(v)):
                 raise FloatingPointError("registrar returned non-finite vertices (diverged)")
-            c = _criteria.evaluate(self.scan, v, self.cad, noise=self.noise, cad_query=self.cad_query)
+            ref = getattr(self.registrar, "strain_reference", None)  # the rest shape a sheet registrar assumes
+            c = _criteria.evaluate(self.scan if ref is None else self.scan.copy(vertices=ref), v, self.cad,
+                                   noise=self.noise, cad_query=self.cad_query)
             res["criteria_seconds"] = time.perf_counter() - t_reg
             sc = c.scalars()
             mvs = float(np.max(c.vertex_strain)) if c.vertex_strain.size else 0.0

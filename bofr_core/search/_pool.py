@@ -4,7 +4,9 @@
 The state of one NOMAD run (:class:`_Run`): PyNomad's callback, the budget,
 warm starts, recording in NOMAD's order, progress, and the ``fork`` process
 pool that evaluates a block in parallel (workers read the black box from
-inherited memory, so nothing big is pickled).
+inherited memory, so nothing big is pickled), and the workers' shared count
+of a block's unfinished jobs, from which a straggler learns that it may use
+the idle workers' cores (:class:`_IdleCores`).
 """
 from __future__ import annotations
 
@@ -61,10 +63,35 @@ def _child_ping() -> int:
     return os.getpid()
 
 
+class _IdleCores:
+    """A worker's thread budget: all the workers' cores shared by the block's jobs still running.
+
+    ``pending`` (shared memory) counts the jobs of the current block that have
+    not finished; the parent sets it when it submits a block and each worker
+    lowers it when its job ends. While every worker is busy a job gets one
+    thread; once the others are idle (the block's straggler), it gets theirs.
+    """
+
+    def __init__(self, pending: Any, workers: int) -> None:
+        self.pending = pending
+        self.workers = workers
+
+    def __call__(self) -> int:
+        return max(1, self.workers // max(1, int(self.pending.value)))
+
+
 def _child_evaluate(run_id: int, params: dict[str, float], initial: Optional[np.ndarray],
                     threads: int = 1, limits: tuple = (None, None)) -> dict[str, Any]:
     bb = _FORK_STATE[run_id]
-    return bb(params, initial, bb.cancel, keep_field="picklable", threads=threads, limits=limits)
+    pending = getattr(bb, "pending", None)
+    budget = None if pending is None else _IdleCores(pending, bb.workers)
+    try:
+        return bb(params, initial, bb.cancel, keep_field="picklable", threads=threads, limits=limits,
+                  thread_budget=budget)
+    finally:
+        if pending is not None:
+            with pending.get_lock():
+                pending.value -= 1
 
 
 def _threads_per_job(n_jobs: int, workers: int) -> list[int]:
@@ -114,6 +141,9 @@ class _Run:
         _FORK_STATE[self.run_id] = self.bb
         self._ctx = ctx
         self._workers = workers
+        if self.bb.takes_budget:  # shared with the workers: how many of a block's jobs still run
+            self.bb.pending = ctx.Value("i", 0)
+            self.bb.workers = workers
         self._new_executor()
 
     def _new_executor(self) -> None:
@@ -270,7 +300,12 @@ class _Run:
 
     def _parallel(self, jobs: list) -> list[Optional[dict]]:
         assert self.executor is not None and self.shared_cancel is not None
-        threads = _threads_per_job(len(jobs), self._workers)
+        if self.bb.pending is not None:
+            # Every job may use every core; its budget (_IdleCores) says when.
+            threads = [self._workers] * len(jobs)
+            self.bb.pending.value = len(jobs)
+        else:
+            threads = _threads_per_job(len(jobs), self._workers)
         limits = self.guard.limits()
         futs = [self.executor.submit(_child_evaluate, self.run_id, params, init, th, limits)
                 for (_x, _u, params, init, _src), th in zip(jobs, threads)]
@@ -299,6 +334,8 @@ class _Run:
                 self.executor.shutdown(wait=True, cancel_futures=True)
                 self._new_executor()
                 _x, _u, params, init, _src = jobs[k]
+                if self.bb.pending is not None:
+                    self.bb.pending.value = 1
                 f = self.executor.submit(_child_evaluate, self.run_id, params, init, 1, limits)
                 try:
                     out[k] = f.result()

@@ -401,3 +401,115 @@ def test_registrar_not_prepared_raises() -> None:
         reg.register({"lam": 2.0, "beta": 2.0})
     with pytest.raises(RuntimeError):      # NotPreparedError is also a RuntimeError
         reg.kernel(2.0)
+
+
+def test_estep_cache_shares_the_first_estep_and_changes_no_bit(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Runs sharing an EStepCache (CAD side, row order, memoised first E-step) give the bits
+    of runs without it, for any thread count and any thread budget."""
+    monkeypatch.setattr(estep_mod, "_CHUNK_ENTRIES", 300 * 24)   # many chunks: the thread pool really splits
+    monkeypatch.setattr(estep_mod, "_ROW_BLOCK", 16)
+    Y, X = small_case()
+    cache = cpd_mod.estep_cache_for(Y, X, w=0.1)
+    assert len(cache._first) == 1                                # primed: the first E-step of w = 0.1
+    (e0, _frac), = cache._first.values()
+    assert not e0.P1.flags.writeable                             # shared by every run: read-only
+    calls = []
+
+    def budget() -> int:                                         # alternates 1 and 2 threads
+        calls.append(1)
+        return 1 + len(calls) % 2
+
+    for lam, beta in ((2.0, 2.0), (50.0, 0.3)):
+        plain = nonrigid_cpd(Y, X, lam=lam, beta=beta, max_iter=50, tol=0.0)
+        for threads, tb in ((1, None), (2, None), (2, budget)):
+            got = nonrigid_cpd(Y, X, lam=lam, beta=beta, max_iter=50, tol=0.0, estep_cache=cache,
+                               threads=threads, thread_budget=tb)
+            assert np.array_equal(got.vertices, plain.vertices)
+            assert got.objective == plain.objective and got.sigma2 == plain.sigma2
+            assert got.sparse_iterations == plain.sparse_iterations > 0
+    assert len(calls) == 2 * 50                                  # asked before every iteration
+    assert len(cache._first) == 1                                # every run hit the memo
+    # another w misses the memo, computes its own first E-step and remembers it
+    a = nonrigid_cpd(Y, X, w=0.2, max_iter=20, tol=0.0, estep_cache=cache)
+    b = nonrigid_cpd(Y, X, w=0.2, max_iter=20, tol=0.0)
+    assert np.array_equal(a.vertices, b.vertices) and len(cache._first) == 2
+    # the memoised first E-step is the E-step itself
+    norm = Normalization.from_fixed(X)
+    T, Xn = norm.forward(Y), norm.forward(X)
+    s2 = cpd_mod._sigma2_init(Xn, T)
+    c0 = estep_mod._outlier_c(s2, 0.1, len(T), len(Xn))
+    fresh = estep_mod._EStep(Xn, len(T), cpd_mod.DEFAULT_TRUNCATION)(T, s2, c0)
+    assert all(np.array_equal(x, y) for x, y in zip(fresh[:3], e0[:3])) and fresh[3] == e0[3]
+    with pytest.raises(InputError, match="estep_cache"):
+        nonrigid_cpd(Y + 1.0, X, max_iter=2, estep_cache=cache)
+    with pytest.raises(InputError, match="estep_cache"):
+        nonrigid_cpd(Y, X, max_iter=2, estep_cache="not a cache")
+
+
+def test_registrar_shares_its_estep_cache_and_budget_changes_nothing() -> None:
+    Y, X = small_case()
+    scan, cad = Mesh(Y, np.zeros((0, 3), dtype=np.int64)), Mesh(X, np.zeros((0, 3), dtype=np.int64))
+    reg = CPDRegistrar()
+    reg.prepare(scan, cad, None)
+    assert reg._estep_cache is not None and len(reg._estep_cache._first) == 1
+    plain = nonrigid_cpd(Y, X, lam=3.0, beta=1.0)
+    for kw in ({}, {"threads": 2}, {"threads": 2, "thread_budget": lambda: 2}):
+        out = reg.register({"lam": 3.0, "beta": 1.0}, **kw)
+        assert np.array_equal(out.vertices, plain.vertices) and out.iterations == plain.iterations
+
+
+def _plate_mesh(nx: int, ny: int, sag: float = 0.0) -> Mesh:
+    """Triangulated 300 x 200 mm plate (bent along x by ``sag``)."""
+    v = bent_plate(nx, ny, sag) if sag else plate(nx, ny)
+    k = np.arange(nx * ny).reshape(ny, nx)[:-1, :-1].ravel()
+    f = np.r_[np.c_[k, k + 1, k + nx + 1], np.c_[k, k + nx + 1, k + nx]]
+    return Mesh(v, f)
+
+
+class _BudgetField:
+    """A picklable field that keeps the thread budget a registration saw at its end."""
+
+    def __init__(self, threads: int, budget: int) -> None:
+        self.threads, self.budget = threads, budget
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        return np.zeros_like(points)
+
+
+class _BudgetCPD(CPDRegistrar):
+    def register(self, params, *, progress=None, cancel=None, threads=1, thread_budget=None):
+        out = super().register(params, progress=progress, cancel=cancel, threads=threads,
+                               thread_budget=thread_budget)
+        out.field = _BudgetField(threads, 0 if thread_budget is None else thread_budget())
+        return out
+
+
+def test_search_gives_a_straggler_the_idle_cores_and_the_same_results() -> None:
+    """In the search, a CPD job gets every worker's threads with a budget that rises to all
+    of them once it runs alone; one worker or two, the evaluations are identical."""
+    from bofr_core.proximity import SurfaceQuery
+    from bofr_core.search import SearchSettings, run_search
+    from bofr_core.search._pool import _IdleCores
+    import multiprocessing
+
+    pending = multiprocessing.get_context("fork").Value("i", 4)
+    budget = _IdleCores(pending, 2)
+    assert budget() == 1
+    pending.value = 2
+    assert budget() == 1
+    pending.value = 1
+    assert budget() == 2
+    scan, cad = _plate_mesh(16, 11, sag=4.0), _plate_mesh(12, 9)
+    cq = SurfaceQuery(cad)
+    runs = []
+    for workers in (1, 2):
+        reg = _BudgetCPD(max_iter=40)
+        reg.prepare(scan, cad, cq)
+        runs.append(run_search(reg, scan, cad, SearchSettings(method="bofr2", budget=9, workers=workers,
+                                                              block_size=4, model_search=False), cad_query=cq))
+    one, two = runs
+    assert [e.params for e in one.evaluations] == [e.params for e in two.evaluations]
+    assert all(np.array_equal(a.vertices, b.vertices) for a, b in zip(one.evaluations, two.evaluations))
+    assert {e.field.budget for e in one.evaluations} == {0}            # one process: no budget
+    assert {e.field.threads for e in two.evaluations} == {2}           # the pool is always there ...
+    assert {e.field.budget for e in two.evaluations} == {1, 2}         # ... and used only when alone
