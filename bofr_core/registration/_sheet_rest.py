@@ -13,6 +13,7 @@ gauge and what was measured: docs/registration-sheet.md, "Elastic free states".
 """
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -58,6 +59,9 @@ class NormalRest:
                     fit_rms=self.fit_rms, strain_rms=self.strain_rms)
 
 
+_CURVEDNESS: dict[tuple, float] = {}  # (vertices digest, samples) -> curvedness: one CAD, several prepares
+
+
 def curvedness(cad: Mesh, samples: int = 400) -> float:
     """How doubly curved the nominal is: ``sqrt(|median K|) * D`` (dimensionless).
 
@@ -68,6 +72,18 @@ def curvedness(cad: Mesh, samples: int = 400) -> float:
     (a developable surface has K = 0), ``D / R`` for a sphere or a saddle of
     radius ``R``.
     """
+    v = cad.vertices
+    # The search's prepare and the refinement's see the same CAD: the 400 local fits once (0.2-0.3 s).
+    key = (hashlib.sha1(np.ascontiguousarray(v, dtype=np.float64).tobytes()).digest(),
+           hashlib.sha1(np.ascontiguousarray(cad.faces).tobytes()).digest(), int(samples))
+    if key not in _CURVEDNESS:
+        if len(_CURVEDNESS) > 8:
+            _CURVEDNESS.clear()
+        _CURVEDNESS[key] = _curvedness(cad, samples)
+    return _CURVEDNESS[key]
+
+
+def _curvedness(cad: Mesh, samples: int) -> float:
     v = cad.vertices
     n = len(v)
     nrm = cad.vertex_normals()
