@@ -132,12 +132,16 @@ class Registrar(Protocol):
         threads : int
             Optional keyword: how many threads it may use now; a speed hint
             only, the result must not depend on it.
+        thread_budget : callable, optional
+            Optional keyword, passed with ``threads`` to registrars that declare
+            it: returns how many of those threads may run *now* (all of them
+            once the job runs alone in its block). A speed hint too.
 
-        ``initial`` and ``threads`` are optional for an implementation: one
+        ``initial``, ``threads`` and ``thread_budget`` are optional for an implementation: one
         that cannot use a keyword leaves it out of its own signature, and the
         search passes each keyword only to registrars whose ``register``
         declares it (``inspect.signature``). :class:`~.sheet.SheetRegistrar`
         declares ``initial``; :class:`~.cpd_registrar.CPDRegistrar` declares
-        ``threads``.
+        ``threads`` and ``thread_budget``.
         """
         ...
