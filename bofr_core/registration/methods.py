@@ -87,7 +87,8 @@ class Method:
 
 # The thin sheet's registration hardly depends on its two parameters inside
 # their bounds (issue 11: every member fits within 0.03 um of the others, only
-# the strain changes), so 8 evaluations, on the scan simplified to 4,000
+# the strain changes), so 5 evaluations (the start point and its first poll),
+# on the scan simplified to 4,000
 # triangles, are enough (more find members with a little less strain, not a
 # better inspection); the selected one is then registered again on the full
 # registration mesh (docs/registration-sheet.md). Its front is flat (fits within
@@ -95,7 +96,9 @@ class Method:
 # least strained is noise: another tessellation of the CAD (case B, STEP) or of
 # the scan (R4, a point cloud: a dent by 23 um) moved the choice (issues 13, 10).
 # It selects the earliest evaluation tied with the best on every axis (the start
-# point when it is tied), which that noise cannot move. CPD
+# point when it is tied), which that noise cannot move; on 28 held-out
+# variants it chose one of the first five with a budget of 8 (evaluation 0 on
+# 27), so the default budget is those five (benchmarks/held_out.py). CPD
 # evaluations cost about 1 s each: with model searches off and blocks of 4 poll
 # points both cores work (case A1, 50 evaluations: 31-34 s instead of 48 s,
 # same member).
@@ -103,7 +106,7 @@ METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("sheet", "Thin sheet (default)", "thin-sheet registrar (bending free, stretch penalised)",
-               ("fit", "strain"), EARLIEST_TIED, 8, 2, True, False, _sheet, search_triangles=4000),
+               ("fit", "strain"), EARLIEST_TIED, 5, 2, True, False, _sheet, search_triangles=4000),
         Method("bofr2", "BOFR-2: nonrigid CPD, QoS selection",
                "BOFR-2: nonrigid CPD, objectives Hausdorff / strain, QoS selection",
                ("hausdorff", "strain"), NEAREST_ORIGIN, 50, 4, False, True, _cpd),
