@@ -6,27 +6,17 @@ summary verdict and every table. Pure (no rendering, no files, no VTK or
 matplotlib), so the PDF and the HTML writers show exactly the same numbers and
 the tests can check them without rendering anything.
 
-Verdict rules (all lengths in mm, ``tol`` = the profile tolerance range)
------------------------------------------------------------------------
-* a **hole** is out of tolerance when :attr:`HoleResult.passed` is False
-  (ISO 1101 position, diametral zone ``position_tolerance``; a missing hole
-  fails);
-* a **contour zone** when :attr:`ZoneResult.passed` is False (some
-  ``|dev| > tol / 2``, or no point measured it);
-* a **defect region** (Grubbs / generalised ESD outliers) when its
-  ``|peak deviation| > tol / 2``;
-* the **surface profile** (all registered vertices) when any
-  ``|deviation| > tol / 2``: the ISO profile zone is the whole surface, so a
-  vertex beyond the zone fails the part even when the outlier test did not
-  isolate it (e.g. a broad registration residual).
+The verdict is the core's one rule (:mod:`bofr_core.measure.verdict`, the
+same for the report and the batch summary): a hole out of its position zone
+or missing, a contour zone beyond ``±tol / 2`` or not measured, a defect
+region or any surface vertex beyond ``±tol / 2`` fails the part. A cancelled
+search makes the verdict *provisional* (it is shown, but from a partial
+search).
 
-The part passes when no feature is out of tolerance. A cancelled search makes
-the verdict *provisional* (it is shown, but from a partial search).
-
-Why one module of ~600 lines: one small function per table over the same
-:class:`Table` and formatting helpers; while issue 12's colour scale, probes
-and sections and issue 14's inspection result are added to it, a split by
-report section would collide with them, so it waits until they have landed.
+Why one module of ~640 lines: one small function per table over the same
+:class:`Table`, :func:`_feature_table` and formatting helpers, which every
+table uses; split by report section, each piece would import all of them
+back. The part to move out first if it grows: the header and summary tables.
 """
 from __future__ import annotations
 

@@ -6,6 +6,10 @@ bending is (nearly) free, in-plane stretch is expensive. Membrane, bending,
 point-to-plane surface and contour terms with robust weights, minimised by
 Levenberg-Marquardt (:mod:`._sheet_model`, :mod:`._sheet_terms`). The energy,
 the solver and the measurements behind each choice: docs/registration-sheet.md.
+
+Why ~510 lines: the registrar's public face (parameters, prepare, register,
+the coarse-to-fine carry) and its LM loop share one state; the model, the
+terms and the rest metric are already in their own modules.
 """
 from __future__ import annotations
 
