@@ -17,8 +17,8 @@ What goes in, beyond what PyInstaller's import analysis finds:
   imported lazily, by name);
 * their package data: the demo case (``bofr_core/data/demo``) and the icons
   (``app/icons``), found at run time with ``importlib.resources``;
-* Qt's platform plugins (xcb on Linux), VTK, pymeshlab's native libraries and
-  plugins, NOMAD (``PyNomad``): collected by the hooks of PyInstaller and
+* Qt's platform plugins (xcb on Linux), VTK, NOMAD (``PyNomad``),
+  fast-simplification's and gmsh's native libraries: collected by the hooks of PyInstaller and
   pyinstaller-hooks-contrib, which know each platform's layout.
 
 The spec is written for Linux, Windows and macOS alike: the icon format, the

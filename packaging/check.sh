@@ -107,7 +107,8 @@ for f in bofr bofr-gui install.sh share/applications/bofr-inspect.desktop \
   need_file "$B/$f"
 done
 ls "$B"/_internal/PyNomad*.so >/dev/null 2>&1 || fail "PyNomad (NOMAD) is missing"
-ls "$B"/_internal/pymeshlab/lib/plugins/*.so >/dev/null 2>&1 || fail "pymeshlab's plugins are missing"
+ls "$B"/_internal/fast_simplification/_simplify*.so >/dev/null 2>&1 || fail "fast-simplification's extension is missing"
+ls "$B"/_internal/libgmsh.so* >/dev/null 2>&1 || fail "gmsh's library (STEP/IGES) is missing"
 ls "$B"/_internal/vtkmodules/libvtkRenderingOpenGL2*.so* >/dev/null 2>&1 || fail "VTK's OpenGL renderer is missing"
 if command -v desktop-file-validate >/dev/null; then desktop-file-validate "$B/share/applications/bofr-inspect.desktop"; fi
 # Every dependency of every bundled library must resolve inside the bundle or on
