@@ -248,49 +248,52 @@ def met(row: dict) -> str:
     return "all met" if not bad else "MISSED: " + ", ".join(bad)
 
 
+def _md(header: list[str], cells: list[list[str]]) -> list[str]:
+    """A markdown table: the header line, the rule, one line per row of cells."""
+    return (["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(c) + " |" for c in cells])
+
+
 def table(rows: list[dict]) -> str:
     """Markdown: one line per variant, then the twin comparisons and per-defect detail."""
-    lines = ["| variant | kind | scan vertices (clutter) | worst hole/contour (um) | dent (um) | fit p95 (um) "
-             "| excluded (wrongly / clutter kept) | selected | wall (s) | s per 1,000 vertices | load 1-min "
-             "| targets |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        des = f" design {r['design']}" if r["design"] else ""
-        lines.append(
-            f"| {r['id']}{des} | {r['kind']} | {r['n_scan']} ({r['n_clutter']}) | {r['worst_hole_contour_um']:.0f} | "
-            f"{r['worst_dent_um']:.0f} | {r['fit_p95_um']:.0f} | {r['excluded']} ({r['excluded_wrongly']} / "
-            f"{r['clutter_kept']}) | {r['diagnostics']['selected']} | {r['seconds']:.1f} | "
-            f"{r['s_per_1000_vertices']:.2f} | {r['load_before'][0]:.1f}-{r['load_after'][0]:.1f} | {met(r)} |")
+    lines = _md(["variant", "kind", "scan vertices (clutter)", "worst hole/contour (um)", "dent (um)", "fit p95 (um)",
+                 "excluded (wrongly / clutter kept)", "selected", "wall (s)", "s per 1,000 vertices", "load 1-min",
+                 "targets"],
+                [[f"{r['id']}" + (f" design {r['design']}" if r["design"] else ""), r["kind"],
+                  f"{r['n_scan']} ({r['n_clutter']})", f"{r['worst_hole_contour_um']:.0f}",
+                  f"{r['worst_dent_um']:.0f}", f"{r['fit_p95_um']:.0f}",
+                  f"{r['excluded']} ({r['excluded_wrongly']} / {r['clutter_kept']})", f"{r['diagnostics']['selected']}",
+                  f"{r['seconds']:.1f}", f"{r['s_per_1000_vertices']:.2f}",
+                  f"{r['load_before'][0]:.1f}-{r['load_after'][0]:.1f}", met(r)] for r in rows])
     pairs = [r for r in rows if r.get("versus")]
     if pairs:
-        lines += ["", "Twins (the same part scanned otherwise; um):", "",
-                  "| variant | versus | rule | max defect difference | max vertex difference "
-                  "| p95 vertex difference | time ratio | align stage extra (s) | met |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for r in pairs:
-            vs = r["versus"]
-            lines.append(f"| {r['id']} | {r['pair']} | {r['versus_rule']} | {vs['max_eda_difference_um']:.1f} | "
-                         f"{vs['max_vertex_difference_um']:.1f} | {vs['p95_vertex_difference_um']:.1f} | "
-                         f"{vs['time_ratio']:.2f} | {vs['align_extra_s']:+.2f} | "
-                         f"{'yes' if r['versus_target'] else 'NO'} |")
-    lines += ["", "Diagnostics (result.json of each run):", "",
-              "| variant | warnings | excluded by reason | coverage | selected converged | not converged / timed out "
-              "| rest metric | alignment ambiguous |", "|---|---|---|---|---|---|---|---|"]
-    for r in rows:
-        d = r["diagnostics"]
-        rm = d.get("rest_metric") or {}
-        rm_s = ", ".join(f"{k}={_short(v)}" for k, v in rm.items()) if rm else "-"
-        conv = d["convergence"]
-        lines.append(f"| {r['id']} | {'; '.join(map(str, d['warnings'])) or '-'} | "
-                     f"{_short(d['excluded'].get('by_reason'))} | {_short(d['registered'].get('coverage'))} | "
-                     f"{conv.get('selected_converged')} | {len(conv.get('not_converged', []))} / "
-                     f"{len(conv.get('timed_out', []))} | {rm_s} | {d['alignment'].get('ambiguous')} |")
-    lines += ["", "Per defect, known amplitude (KDA) and estimated (EDA), um:", "",
-              "| variant | defect | KDA | EDA | error |", "|---|---|---|---|---|"]
-    for r in rows:
-        for d in r["defects"]:
-            lines.append(f"| {r['id']} | {d['id']} | {1000 * d['kda_mm']:.0f} | {1000 * d['eda_mm']:.0f} | "
-                         f"{d['error_um']:.0f} |")
+        lines += ["", "Twins (the same part scanned otherwise; um):", ""]
+        lines += _md(["variant", "versus", "rule", "max defect difference", "max vertex difference",
+                      "p95 vertex difference", "time ratio", "align stage extra (s)", "met"],
+                     [[r["id"], r["pair"], r["versus_rule"], f"{r['versus']['max_eda_difference_um']:.1f}",
+                       f"{r['versus']['max_vertex_difference_um']:.1f}", f"{r['versus']['p95_vertex_difference_um']:.1f}",
+                       f"{r['versus']['time_ratio']:.2f}", f"{r['versus']['align_extra_s']:+.2f}",
+                       "yes" if r["versus_target"] else "NO"] for r in pairs])
+    lines += ["", "Diagnostics (result.json of each run):", ""]
+    lines += _md(["variant", "warnings", "excluded by reason", "coverage", "selected converged",
+                  "not converged / timed out", "rest metric", "alignment ambiguous"],
+                 [_diagnostics(r) for r in rows])
+    lines += ["", "Per defect, known amplitude (KDA) and estimated (EDA), um:", ""]
+    lines += _md(["variant", "defect", "KDA", "EDA", "error"],
+                 [[r["id"], d["id"], f"{1000 * d['kda_mm']:.0f}", f"{1000 * d['eda_mm']:.0f}", f"{d['error_um']:.0f}"]
+                  for r in rows for d in r["defects"]])
     return "\n".join(lines) + "\n"
+
+
+def _diagnostics(r: dict) -> list[str]:
+    """The diagnostics row of one variant (from its result.json)."""
+    d = r["diagnostics"]
+    rm = d.get("rest_metric") or {}
+    conv = d["convergence"]
+    return [r["id"], "; ".join(map(str, d["warnings"])) or "-", _short(d["excluded"].get("by_reason")),
+            _short(d["registered"].get("coverage")), f"{conv.get('selected_converged')}",
+            f"{len(conv.get('not_converged', []))} / {len(conv.get('timed_out', []))}",
+            ", ".join(f"{k}={_short(v)}" for k, v in rm.items()) if rm else "-", f"{d['alignment'].get('ambiguous')}"]
 
 
 def _short(x: Any) -> str:
