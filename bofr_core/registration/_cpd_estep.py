@@ -33,6 +33,18 @@ _TINY_C = 1e-30                   # below this the outlier term cannot rescue un
 # leaves its SIMD path for inputs in the underflow range and gets 5-12x slower
 # (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
 _EXP_FLOOR = -700.0
+# The dense E-step's exponentials are taken in float32, where numpy has a SIMD
+# exp on AVX2 (float64 has one only with AVX-512F): 6x faster here (8M entries:
+# 11 ms against 67 ms) and the dense E-step ~2x. The exponents are formed and
+# every sum is taken in float64, so the only change is the rounding of each
+# entry (relative 2^-24 |x| from the exponent, 1 ulp from exp: ~1e-7 on the
+# entries that carry weight). float32 exp leaves its fast path and loses
+# precision below -87.3 (denormals), so exponents are clipped at _F32_FLOOR,
+# where the entry (1.6e-38) is zero against any denominator this path allows
+# (see _F32_MIN_C). docs/registration-cpd.md ("Speed").
+_F32_FLOOR = -87.0
+_F32_EXP_FLOOR = math.exp(_F32_FLOOR)
+_F32_MIN_C = 1e-12     # float32 path only if M exp(_F32_FLOOR) <= 1e-12 c: the clip's bias is below 1e-12 of den
 _PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.2 r, reused while they cover r
 _ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
 
@@ -44,6 +56,24 @@ class EStepResult(NamedTuple):
     Pt1: np.ndarray     # (N,) P^T 1: share of each fixed point explained by the moving points
     PX: np.ndarray      # (M, 3) P X
     logden: float       # sum_n log(den_n), the likelihood term of the objective
+
+
+def _exp_of(x: np.ndarray, single: bool, scratch: Optional[np.ndarray] = None, clip: bool = True) -> np.ndarray:
+    """``exp(x)`` of float64 exponents ``x`` (any shape), in place, in float32 if ``single``.
+
+    ``single``: the exponentials are taken in float32 (clipped at _F32_FLOOR
+    when ``clip``; see there) and written back into ``x`` as float64, so every
+    later sum is in float64. ``scratch`` is a float32 array of ``x``'s shape.
+    """
+    if not single:
+        return np.exp(x, out=x)
+    x32 = np.empty(x.shape, np.float32) if scratch is None else scratch
+    x32[...] = x
+    if clip:
+        np.maximum(x32, _F32_FLOOR, out=x32)
+    np.exp(x32, out=x32)
+    x[...] = x32
+    return x
 
 
 def _outlier_c(sigma2: float, w: float, M: int, N: int) -> float:
@@ -288,8 +318,8 @@ class _EStep:
         Xa[:, :3] = self.Xs
         Xa[:, 3] = 1.0
         Xa[:, 4] = self.xxs * (-0.5 * k)
-        rows, clip, _ = tiles
-        task = partial(self._dense_chunk, Ta, Xa, c, rows, clip)
+        rows, lowest, _ = tiles
+        task = partial(self._dense_chunk, Ta, Xa, c, rows, lowest)
         chunks = range(len(self.starts))
         parts = [task(i) for i in chunks] if self._pool is None else list(self._pool.map(task, chunks))
         # Accumulated in chunk order whatever ran them, so any thread count gives
@@ -317,12 +347,12 @@ class _EStep:
         return EStepResult(P1, Pt1, PX, float(logd.sum()))
 
     def _tiles(self, Tp: np.ndarray, r: Optional[float], k: float):
-        """Per column chunk its rows (None: all) and whether exp() needs the clip,
+        """Per column chunk its rows (None: all) and a lower bound of its exponents,
         and the fraction of the M x N pairs surely within ``r`` (1 when r is None).
 
         Row-block boxes against chunk boxes: a block takes part if its box is
-        within ``r`` of the chunk's; the clip is needed if the farthest pair of
-        the chunk's rows can have an exponent below the floor.
+        within ``r`` of the chunk's; the bound is the exponent of the farthest
+        pair the chunk's boxes allow (the clips are needed only below a floor).
         """
         lo = np.minimum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
         hi = np.maximum.reduceat(Tp, self.row_starts, axis=0) if self.M else np.zeros((0, 3))
@@ -339,26 +369,28 @@ class _EStep:
             inside = far2 <= r * r                                 # every pair of the tile is within r
             sure = float(self._block_sizes @ inside @ self._chunk_sizes) / max(1, self.M * self.N)
         rows: list[Optional[np.ndarray]] = []
-        clip = np.empty(n_chunks, dtype=bool)
+        lowest = np.empty(n_chunks)
         for i in range(n_chunks):
             if near is None or near[:, i].all():
                 rows.append(None)
-                clip[i] = 0.5 * k * float(far2[:, i].max(initial=0.0)) > -_EXP_FLOOR
+                lowest[i] = -0.5 * k * float(far2[:, i].max(initial=0.0))
                 continue
             blocks = np.flatnonzero(near[:, i])
             rows.append(np.concatenate([self._row_ranges[b] for b in blocks]) if len(blocks)
                         else np.zeros(0, dtype=np.intp))
-            clip[i] = 0.5 * k * float(far2[blocks, i].max(initial=0.0)) > -_EXP_FLOOR
-        return rows, clip, sure
+            lowest[i] = -0.5 * k * float(far2[blocks, i].max(initial=0.0))
+        return rows, lowest, sure
 
-    def _buffer(self, size: int) -> np.ndarray:
-        # One scratch block per thread: reused, so no page faults per chunk.
-        buf = getattr(self._local, "buf", None)
+    def _buffer(self, size: int, dtype: type = np.float64) -> np.ndarray:
+        # One scratch block per thread and dtype: reused, so no page faults per chunk.
+        name = "buf" if dtype is np.float64 else "buf32"
+        buf = getattr(self._local, name, None)
         if buf is None or buf.size < size:
-            buf = self._local.buf = np.empty(max(size, self.M * self.nb))
+            buf = np.empty(max(size, self.M * self.nb), dtype=dtype)
+            setattr(self._local, name, buf)
         return buf[:size]
 
-    def _dense_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, rows: list, clip: np.ndarray, i: int):
+    def _dense_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, rows: list, lowest: np.ndarray, i: int):
         """Column chunk ``i``: ``(Z = A @ [rr, X rr] over its rows (n, 4), Pt1 part, log den part)``."""
         j0 = self.starts[i]
         j1 = min(self.N, j0 + self.nb)
@@ -372,7 +404,7 @@ class _EStep:
             # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
             cm = A.max(axis=0) if len(Tr) else np.zeros(w)
             A -= cm
-            if clip[i]:
+            if lowest[i] < _EXP_FLOOR:
                 np.maximum(A, _EXP_FLOOR, out=A)
             np.exp(A, out=A)
             se = self._ones[:len(Tr)] @ A
@@ -381,9 +413,12 @@ class _EStep:
                 logd = np.logaddexp(logd, math.log(c))
             rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
         else:
-            if clip[i]:
-                np.maximum(A, _EXP_FLOOR, out=A)   # exp() leaves its fast path below ~-708
-            np.exp(A, out=A)
+            if len(Tr) * _F32_EXP_FLOOR <= _F32_MIN_C * c:
+                _exp_of(A, True, self._buffer(A.size, np.float32).reshape(A.shape), lowest[i] < _F32_FLOOR)
+            else:
+                if lowest[i] < _EXP_FLOOR:
+                    np.maximum(A, _EXP_FLOOR, out=A)   # exp() leaves its fast path below ~-708
+                np.exp(A, out=A)
             se = self._ones[:len(Tr)] @ A
             den = se + c                 # >= c > 0
             rr = 1.0 / den
@@ -407,7 +442,7 @@ class _EStep:
         d = np.take(T, i, axis=0)
         d -= Xj
         d2 = np.einsum("ij,ij->i", d, d)
-        e = np.exp(d2 * (-0.5 / sigma2))
+        e = _exp_of(d2 * (-0.5 / sigma2), M * _F32_EXP_FLOOR <= _F32_MIN_C * c)
         e[d2 > r * r] = 0.0     # exact zeros: the sums equal those over the pairs within r
         se = np.bincount(j, weights=e, minlength=N)
         den = se + c
