@@ -3,7 +3,7 @@
 
 :class:`SheetModel`: what :meth:`SheetRegistrar.prepare
 <bofr_core.registration.sheet.SheetRegistrar.prepare>` computes once per
-scan/CAD pair (rest frames, boundary weights, the CAD contour, bending flaps,
+scan/CAD pair (rest frames, boundary weights, the CAD contour and its arcs, bending flaps,
 the smoother, the fixed sparse pattern of the Gauss-Newton matrix), and the
 energy, gradient and damped Gauss-Newton matrix on it. Everything that
 changes during a registration is passed in (:class:`._sheet_terms._State`,
@@ -17,12 +17,11 @@ from typing import Any, Optional
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as sla
-from scipy.spatial import cKDTree
 
 from ..errors import ConvergenceError, InputError
-from ..geometry import closest_on_segments
 from ..mesh import Mesh
 from ..proximity import SurfaceQuery
+from ._sheet_contour import SheetContour
 from ._sheet_rest import NormalRest, normal_rest, strain_rows
 from ._sheet_terms import (
     _cauchy_energy,
@@ -175,20 +174,11 @@ class SheetModel:
         self.bnd_len = lw[self.bnd]
 
     def _cad_contour(self) -> None:
-        """CAD boundary segments with the in-plane outward normal of each, and a tree of their mid-points."""
+        """CAD boundary edges with the arc each is a chord of (:class:`._sheet_contour.SheetContour`)."""
         seg, seg_face, _ = self.cad.boundary_half_edges
         if self.bnd.size and not len(seg):
             raise InputError("sheet registrar: the CAD mesh has no boundary (contour) to register the scan's onto")
-        cv = self.cad.vertices
-        self.s0 = cv[seg[:, 0]]
-        self.s1 = cv[seg[:, 1]]
-        d = self.s1 - self.s0
-        dl = np.linalg.norm(d, axis=1)
-        tang = d / np.maximum(dl, 1e-300)[:, None]
-        out = np.cross(tang, self.cad_normals[seg_face])  # faces are on the left of their half-edges
-        self.seg_m = out / np.maximum(np.linalg.norm(out, axis=1), 1e-300)[:, None]
-        self.seg_tree = cKDTree(0.5 * (self.s0 + self.s1)) if len(seg) else None
-        self.seg_half = float(0.5 * dl.max()) if len(seg) else 0.0
+        self.contour = SheetContour.of(self.cad.vertices, self.cad_normals, seg, seg_face) if len(seg) else None
 
     def _bending_flaps(self, area2: np.ndarray, bending_length: Optional[float], bending_spacings: float) -> None:
         """Every interior edge's flap and discrete-shell weight; the bending stiffness ``L_b^4``."""
@@ -289,11 +279,8 @@ class SheetModel:
         cp, face = self.tracker.closest(x, None if prev is None else prev.data.face)
         nrm = self.cad_normals[face]
         d = np.einsum("ij,ij->i", x - cp, nrm)
-        if self.bnd.size and self.seg_tree is not None:
-            xb = x[self.bnd]
-            _, bp, si = closest_on_segments(xb, self.s0, self.s1, self.seg_tree, self.seg_half)
-            m = self.seg_m[si]
-            db = np.einsum("ij,ij->i", xb - bp, m)
+        if self.bnd.size and self.contour is not None:
+            db, m, bp = self.contour.distance(x[self.bnd])
         else:
             bp = np.zeros((0, 3))
             m = np.zeros((0, 3))

@@ -232,9 +232,9 @@ class _Data:
     normal: np.ndarray  # (n, 3) CAD face normal at the closest point
     cp: np.ndarray  # (n, 3) closest CAD point
     face: np.ndarray  # (n,) CAD face index
-    db: np.ndarray  # (nb,) signed in-plane distance of boundary vertices to the CAD contour
-    m: np.ndarray  # (nb, 3) in-plane outward normal of the CAD contour there
-    bp: np.ndarray  # (nb, 3) closest CAD contour point
+    db: np.ndarray  # (nb,) signed in-plane distance of boundary vertices to the CAD contour's arcs (not chords)
+    m: np.ndarray  # (nb, 3) in-plane outward normal of the CAD contour's arc there
+    bp: np.ndarray  # (nb, 3) closest point of the CAD contour's arc
 
 
 @dataclass
