@@ -11,8 +11,11 @@ arcs and hole circles, as they are), then the case's scan is inspected
 ``benchmarks/accuracy.py``) against ``cad.ply`` and against the STEP. Per
 case: the worst hole/contour error of each against the known truth, the
 largest difference of a hole/contour estimate between the two, the member
-each selected, and the mesh path's registered scan measured against both
-nominals (what the B-rep features change alone).
+each selected, the mesh path's registered scan measured against both
+nominals (what the B-rep features change alone), and the largest difference
+of a contour zone's median and of its extremes (minimum, maximum) between
+the two, over every zone (the named ones and the automatic ``E1, E2, ...``,
+matched by name).
 
 Usage::
 
@@ -95,6 +98,38 @@ def _largest_difference(a: dict, b: dict) -> float:
     return 1000 * max(abs(ea[k] - eb[k]) for k in ea)
 
 
+def _zones(defects) -> list[dict]:
+    """Every contour zone's statistics (mm) of a :class:`~bofr_core.measure.DefectReport`."""
+    return [{"name": z.name, "kind": z.kind, "median": z.median, "min": z.min, "max": z.max, "n_points": z.n_points,
+             "length": z.length, "start": z.start.tolist()} for z in defects.contours]
+
+
+def _diff_um(a: float, b: float) -> float:
+    """|a - b| in um; 0 when both are NaN (a zone not measured by either), inf when one is."""
+    if np.isnan(a) or np.isnan(b):
+        return 0.0 if np.isnan(a) and np.isnan(b) else float("inf")
+    return 1000 * abs(a - b)
+
+
+def _zone_difference(a: list[dict], b: list[dict]) -> dict:
+    """Largest difference (um) of a zone's median and of its extremes between two lists of
+    :func:`_zones`, zones matched by name (the names found in only one are listed)."""
+    zb = {z["name"]: z for z in b}
+    out = {"median_um": 0.0, "median_zone": "", "extreme_um": 0.0, "extreme_zone": "",
+           "unmatched": sorted({z["name"] for z in a} ^ set(zb))}
+    for za in a:
+        if za["name"] not in zb:
+            continue
+        o = zb[za["name"]]
+        med = _diff_um(za["median"], o["median"])
+        ext = max(_diff_um(za["min"], o["min"]), _diff_um(za["max"], o["max"]))
+        if med > out["median_um"]:
+            out["median_um"], out["median_zone"] = med, za["name"]
+        if ext > out["extreme_um"]:
+            out["extreme_um"], out["extreme_zone"] = ext, za["name"]
+    return out
+
+
 def run_case(name: str, evals: int | None, workers: int, tmp: Path, chord_tol: float | None = None) -> dict:
     case, paths, zones = case_files(name, tmp)
     step = write_step(name, tmp / name / "cad.step")
@@ -115,13 +150,14 @@ def run_case(name: str, evals: int | None, workers: int, tmp: Path, chord_tol: f
                     "fit": ev.fit, "strain": ev.strain, "selection_reason": i.search.selection_reason,
                     "evaluations": len(i.search.evaluations), "pareto": list(i.search.pareto),
                     "worst_hole_contour_um": s["worst_hole_contour_um"], "worst_dent_um": s["worst_dent_um"],
-                    "fit_p95_um": s["fit_p95_um"], "defects": s["defects"]}
+                    "fit_p95_um": s["fit_p95_um"], "defects": s["defects"], "zones": _zones(i.defects)}
         insp[key] = (i, s, part)
         print(f"{name:3s} {key:4s} {seconds:6.1f} s  member {i.selected} {ev.params}  holes/contours worst "
               f"{s['worst_hole_contour_um']:6.2f} um  dent {s['worst_dent_um']:6.2f} um", flush=True)
     (im, sm, part), (istep, _, _) = insp["mesh"], insp["step"]
     out["largest_difference_um"] = _largest_difference(sm, insp["step"][1])
     out["same_member"] = out["mesh"]["selected"] == out["step"]["selected"]
+    out["zone_difference"] = _zone_difference(out["mesh"]["zones"], out["step"]["zones"])
     # The mesh path's registered scan against the STEP nominal (its mesh and B-rep features):
     # what the nominal changes alone, the registration kept.
     holes, edges = nominal_specs(istep.cad_info.features)
@@ -129,18 +165,27 @@ def run_case(name: str, evals: int | None, workers: int, tmp: Path, chord_tol: f
     d = identify_defects(m.registered, istep.cad, tolerance=settings.tolerance, alpha=settings.alpha,
                          vertex_strain=m.criteria.vertex_strain, zones=zones, nominal_holes=holes, nominal_zones=edges)
     out["same_registration_difference_um"] = _largest_difference(sm, score(case, d, m.criteria.reg_to_cad, part))
+    out["same_registration_zone_difference"] = _zone_difference(out["mesh"]["zones"], _zones(d))
     return out
+
+
+def _zone_cell(zd: dict, what: str) -> str:
+    """``"0.12 um (E5)"``, and the zones only one nominal has."""
+    cell = f"{zd[what + '_um']:.2f} um ({zd[what + '_zone'] or '-'})"
+    return cell + (f", unmatched {', '.join(zd['unmatched'])}" if zd["unmatched"] else "")
 
 
 def table(rows: list[dict]) -> str:
     lines = ["| case | worst hole/contour error, mesh CAD | STEP CAD | largest difference | member (mesh / STEP) "
-             "| same registration, both nominals |", "|---|---|---|---|---|---|"]
+             "| same registration, both nominals | largest zone difference, median | zone min/max |",
+             "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ms, st = r["mesh"], r["step"]
         lines.append(f"| {r['case']} | {ms['worst_hole_contour_um']:.1f} um | {st['worst_hole_contour_um']:.1f} um | "
                      f"{r['largest_difference_um']:.2f} um | {ms['selected']} / {st['selected']}"
                      f"{'' if r['same_member'] else ' (another member)'} | "
-                     f"{r['same_registration_difference_um']:.2f} um |")
+                     f"{r['same_registration_difference_um']:.2f} um | {_zone_cell(r['zone_difference'], 'median')} | "
+                     f"{_zone_cell(r['zone_difference'], 'extreme')} |")
     return "\n".join(lines) + "\n"
 
 

@@ -4,9 +4,9 @@
 Signed in-plane deviation of REG's outer boundary from the CAD outer contour,
 per zone: automatic zones between corners and line/arc changes, plus user
 zones (:class:`Zone`, :mod:`.zones`). Curved CAD contours are measured against
-circular arcs rather than the mesh's chords. Samples on the rim of an
-occlusion or an exclusion (:mod:`.coverage`) are not measured. See
-docs/measure.md.
+the circular arcs the mesh's chords sample (:mod:`bofr_core.contour_arcs`,
+the thin-sheet registrar's rule). Samples on the rim of an occlusion or an
+exclusion (:mod:`.coverage`) are not measured. See docs/measure.md.
 """
 from __future__ import annotations
 
@@ -15,12 +15,13 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
+from ..contour_arcs import CORNER_ANGLE_DEG, arc_distance, edge_curvature
 from ..errors import InputError
 from ..geometry import nearest_segment, unit
 from ..mesh import Mesh
 from ._base import DEFAULT_TOLERANCE_MM, BoundaryModel, outer_loop
 from .coverage import ScanEdges, scan_edges
-from .zones import Zone, ZoneResult, ZoneSpec, measured_lengths, zone_stats
+from .zones import Zone, ZoneResult, ZoneSpec, measured_length, measured_lengths, zone_stats
 from .zones import coerce_zone as _coerce_zone
 
 __all__ = ["STRAIGHT_ANGLE_DEG", "DEFAULT_CORNER_ANGLE_DEG", "Zone", "ZoneResult", "ZoneSpec", "ContourProfile",
@@ -28,8 +29,10 @@ __all__ = ["STRAIGHT_ANGLE_DEG", "DEFAULT_CORNER_ANGLE_DEG", "Zone", "ZoneResult
 
 STRAIGHT_ANGLE_DEG = 2.0
 """Contour vertices turning less than this (degrees) lie on straight edges."""
-DEFAULT_CORNER_ANGLE_DEG = 30.0
-"""Turning angle above which a CAD contour vertex is a corner (zone break), degrees."""
+DEFAULT_CORNER_ANGLE_DEG = CORNER_ANGLE_DEG
+"""Turning angle above which a CAD contour vertex is a corner (zone break, no arc through it), degrees."""
+SPAN_EPS_MM = 1e-9
+"""Slack at the ends of a user zone's arc-length span (round-off of the arc lengths), mm."""
 
 
 @dataclass
@@ -120,37 +123,6 @@ def contour_breaks(points: np.ndarray, corner_angle: float = DEFAULT_CORNER_ANGL
     return np.nonzero(change | corner)[0].astype(np.int64), curved
 
 
-def _segment_curvature(a: np.ndarray, seg_m: np.ndarray, corners: np.ndarray) -> np.ndarray:
-    """Signed curvature of each closed-contour segment (1/mm, + = convex), 0 if straight.
-
-    Menger curvature of the ends, in-plane share only, the smaller of two that
-    bend the same way, 0 at corners: conservative (docs/measure.md, "Arcs").
-    """
-    prev, nxt = np.roll(a, 1, axis=0), np.roll(a, -1, axis=0)
-    e1, e2 = a - prev, nxt - a
-    l1, l2 = np.linalg.norm(e1, axis=1), np.linalg.norm(e2, axis=1)
-    l3 = np.linalg.norm(nxt - prev, axis=1)
-    area2 = np.linalg.norm(np.cross(e1, e2), axis=1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        kv = np.where(l1 * l2 * l3 > 0, 2.0 * area2 / (l1 * l2 * l3), 0.0)
-    m_v = unit(np.roll(seg_m, 1, axis=0) + seg_m)  # segment i-1 ends at vertex i
-    dt = unit(e2) - unit(e1)
-    turn = np.einsum("ij,ij->i", dt, m_v)
-    # Keep the in-plane (geodesic) share of the turn only: a contour that
-    # follows a curved sheet bends along the sheet normal too, and that is not
-    # a curve of the contour within the sheet.
-    ldt = np.linalg.norm(dt, axis=1)
-    kv = -kv * np.divide(turn, ldt, out=np.zeros_like(turn), where=ldt > 0)  # + = convex (turns inward)
-    kv[np.abs(turn) < 1e-12] = 0.0
-    kv[corners] = 0.0
-    ka, kb = kv, np.roll(kv, -1)
-    same = (np.sign(ka) == np.sign(kb)) & (ka != 0)
-    k = np.where(same, np.sign(ka) * np.minimum(np.abs(ka), np.abs(kb)), 0.0)
-    seg_len = np.linalg.norm(nxt - a, axis=1)
-    k[np.abs(k) * seg_len >= 1.9] = 0.0  # a half-circle or more per segment: no arc to trust
-    return k
-
-
 @dataclass
 class _CadContour:
     """The CAD outer contour as segments ``a[i] -> b[i]`` with their local frames.
@@ -166,6 +138,7 @@ class _CadContour:
     seg_n: np.ndarray  # (s, 3)
     seg_m: np.ndarray  # (s, 3)
     seg_len: np.ndarray  # (s,)
+    arc: np.ndarray  # (s + 1,) arc length of the vertices from the start (arc[-1]: the perimeter)
 
     @classmethod
     def of(cls, cad: Mesh, loop: np.ndarray, bm: BoundaryModel) -> "_CadContour":
@@ -177,8 +150,9 @@ class _CadContour:
         fk = np.array([bm.edge_lookup.get((int(min(i, j)), int(max(i, j))), (-1, -1)) for i, j in zip(loop, nxt)])
         if np.any(fk[:, 0] < 0):  # cannot happen for a loop of boundary edges
             raise InputError(f"CAD mesh {cad.name!r}: outer contour is not made of boundary edges")
-        return cls(loop, nxt, a, b, bm.face_normals[fk[:, 0]], bm.edge_out[fk[:, 0], fk[:, 1]],
-                   np.linalg.norm(b - a, axis=1))
+        seg_len = np.linalg.norm(b - a, axis=1)
+        return cls(loop, nxt, a, b, bm.face_normals[fk[:, 0]], bm.edge_out[fk[:, 0], fk[:, 1]], seg_len,
+                   np.r_[0.0, np.cumsum(seg_len)])
 
     def deviation(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Segment, closest point (q, 3) and signed in-plane deviation of points ``p`` (q, 3)."""
@@ -205,24 +179,19 @@ class _CadContour:
             seg[at_v] = np.where(use_next, s_next, s_prev)
         return seg, q, dev
 
-    def arc_deviation(self, p: np.ndarray, seg: np.ndarray, dev: np.ndarray, corners: np.ndarray) -> None:
-        """Replace ``dev`` in place by the distance to the circular arc through the
-        ends of each curved segment (the CAD mesh's chords cut inside convex arcs)."""
+    def arc_deviation(self, p: np.ndarray, seg: np.ndarray, dev: np.ndarray, corner_angle: float) -> None:
+        """Replace ``dev`` in place by the distance to the circular arc each curved segment
+        is a chord of (:func:`~bofr_core.contour_arcs.edge_curvature`; the CAD mesh's chords
+        cut inside convex arcs)."""
         a, b = self.a, self.b
-        kappa = _segment_curvature(a, self.seg_m, corners)
+        kappa = edge_curvature(a, b, self.seg_m, np.c_[self.loop, self.nxt], corner_angle)
         curved = kappa[seg] != 0.0
         if not np.any(curved):
             return
         j = seg[curved]
-        nj, mj = self.seg_n[j], self.seg_m[j]
-        wj = p[curved] - a[j]
-        p_in = a[j] + wj - np.einsum("ij,ij->i", wj, nj)[:, None] * nj
-        k = kappa[j]
-        rho = 1.0 / np.abs(k)
-        half = 0.5 * self.seg_len[j]
-        centre = 0.5 * (a[j] + b[j]) - np.sign(k)[:, None] * mj * np.sqrt(rho**2 - half**2)[:, None]
-        r_p = np.linalg.norm(p_in - centre, axis=1)
-        dev[curved] = np.sign(k) * (r_p - rho)
+        t = unit(b[j] - a[j])
+        dev[curved] = arc_distance(p[curved], 0.5 * (a[j] + b[j]), t, self.seg_m[j], 0.5 * self.seg_len[j],
+                                   kappa[j])[0]
 
     def auto_zones(self, corner_angle: float) -> list[tuple[str, np.ndarray, str]]:
         """Automatic zones: name, segments (in contour order) and ``"line"``/``"arc"``."""
@@ -270,10 +239,23 @@ class _CadContour:
 
     def zone_segments(self, z: Zone) -> np.ndarray:
         """Segments of a user zone, in contour order (wrapping past the start)."""
+        return self.zone_extent(z)[0]
+
+    def zone_extent(self, z: Zone) -> tuple[np.ndarray, Optional[tuple[float, float]]]:
+        """Segments of a user zone in contour order, and its arc-length span.
+
+        The span ``(lo, hi)``, ``0 <= lo < hi <= lo + perimeter`` (``hi`` past
+        the perimeter: it wraps past the start), is the stretch an arc
+        interval or a polyline names, tessellation-free: its samples are those
+        whose closest contour point is in it, and its segments those it
+        overlaps. None for vertex ids (whole segments) and for a polyline of
+        one point or along pieces of contour that do not join.
+        """
         s_count = len(self.loop)
         given = [x is not None for x in (z.vertex_ids, z.arc_interval, z.polyline)]
         if sum(given) != 1:
             raise InputError(f"contour zone {z.name!r}: give exactly one of vertex_ids, arc_interval, polyline")
+        pl = None
         if z.vertex_ids is not None:
             ids = {int(i) for i in z.vertex_ids}
             segs = np.array([i for i in range(s_count) if int(self.loop[i]) in ids and int(self.nxt[i]) in ids],
@@ -283,11 +265,13 @@ class _CadContour:
             if missing and not segs.size:
                 raise InputError(f"contour zone {z.name!r}: vertices {missing[:5]} are not on the CAD outer contour")
         elif z.arc_interval is not None:
-            arc = np.r_[0.0, np.cumsum(self.seg_len)]
-            mid_s = 0.5 * (arc[:-1] + arc[1:])
-            s0, s1 = float(z.arc_interval[0]), float(z.arc_interval[1])
-            inside = (mid_s >= s0) & (mid_s <= s1) if s0 <= s1 else (mid_s >= s0) | (mid_s <= s1)
-            segs = np.nonzero(inside)[0].astype(np.int64)
+            per = float(self.arc[-1])
+            s0, s1 = (min(max(float(x), 0.0), per) for x in z.arc_interval)
+            lo, hi = (s0, s1) if s0 <= s1 else (s0, s1 + per)
+            if hi - lo > 0.0:
+                lo, hi = (lo - per, hi - per) if lo >= per else (lo, hi)
+                return self.span_segments(lo, hi), (lo, hi)
+            segs = np.zeros(0, dtype=np.int64)
         else:
             pl = np.asarray(z.polyline, dtype=np.float64)
             if pl.ndim != 2 or pl.shape[1] not in (2, 3) or len(pl) < 1:
@@ -306,7 +290,46 @@ class _CadContour:
             gap = np.nonzero(np.diff(segs) > 1)[0]
             if gap.size:
                 segs = np.r_[segs[gap[0] + 1 :], segs[: gap[0] + 1]]
-        return segs
+        span = None if pl is None else self.polyline_span(pl, segs)
+        return (segs, None) if span is None else (self.span_segments(*span), span)
+
+    def polyline_span(self, pl: np.ndarray, segs: np.ndarray) -> Optional[tuple[float, float]]:
+        """Arc-length span from the contour point nearest a polyline's (k, 3) first point to that
+        nearest its last, on its segments ``segs`` (contour order) and one more at each end; None
+        for one point, for segments that do not join or that go round the whole contour."""
+        s_count, per = len(self.loop), float(self.arc[-1])
+        if len(pl) < 2 or segs.size >= s_count - 1 or np.any(np.diff(segs) % s_count != 1):
+            return None
+        ext = np.r_[(segs[0] - 1) % s_count, segs, (segs[-1] + 1) % s_count]
+        j, t = nearest_segment(pl[[0, -1]], self.a[ext], self.b[ext])
+        r0 = float(self.arc[ext[0]])
+        u = np.sort((self.arc[ext[j]] + t * self.seg_len[ext[j]] - r0) % per)
+        if u[1] - u[0] <= SPAN_EPS_MM:
+            return None
+        lo = (r0 + u[0]) % per
+        return lo, lo + (u[1] - u[0])
+
+    def span_segments(self, lo: float, hi: float) -> np.ndarray:
+        """Segments (contour order, from the one holding ``lo``) overlapping the arc-length span ``lo``..``hi``."""
+        per, s_count = float(self.arc[-1]), len(self.loop)
+        starts = np.r_[self.arc[:-1], self.arc[:-1] + per]
+        ends = np.r_[self.arc[1:], self.arc[1:] + per]
+        over = np.flatnonzero(np.minimum(ends, hi) - np.maximum(starts, lo) > SPAN_EPS_MM)
+        return np.array(list(dict.fromkeys((over % s_count).tolist())), dtype=np.int64)
+
+    def in_span(self, pos: np.ndarray, lo: float, hi: float) -> np.ndarray:
+        """Whether arc lengths ``pos`` (q,) along the contour are in the span ``lo``..``hi``."""
+        per = float(self.arc[-1])
+        lo, hi = lo - SPAN_EPS_MM, hi + SPAN_EPS_MM
+        return ((pos >= lo) & (pos <= hi)) | ((pos + per >= lo) & (pos + per <= hi))
+
+    def point_at(self, s: float) -> np.ndarray:
+        """The CAD contour point (3,) at arc length ``s`` from the start (taken modulo the perimeter)."""
+        per = float(self.arc[-1])
+        s = s - per if s > per else s
+        j = int(np.clip(np.searchsorted(self.arc, s, side="right") - 1, 0, len(self.loop) - 1))
+        f = (s - self.arc[j]) / self.seg_len[j] if self.seg_len[j] > 0 else 0.0
+        return self.a[j] + (self.b[j] - self.a[j]) * min(max(f, 0.0), 1.0)
 
 
 def measure_contour(
@@ -371,15 +394,24 @@ def measure_contour(
     corners = contour_corners(cc.a, corner_angle)
     ed = _edges if _edges is not None else scan_edges(registered, cad)
     measured = ~ed.vertex_cut[r_loop]
-    arc = np.r_[0.0, np.cumsum(cc.seg_len)]
+    arc, per = cc.arc, float(cc.arc[-1])
     pos = arc[seg] + np.minimum(np.linalg.norm(q - cc.a[seg], axis=1), cc.seg_len[seg])
     step = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
     reach = np.maximum(step, np.roll(step, 1))
     seg_measured = measured_lengths(arc, pos[measured], reach[measured])
 
     def stats(name: str, kind: str, segs: np.ndarray, shape: str = "", src: str = "mesh") -> ZoneResult:
-        return zone_stats(name, kind, segs, seg, dev, r_loop, measured, cc.seg_len, seg_measured, (cc.a, cc.b),
-                          tolerance, shape, src)
+        """A zone of whole CAD segments."""
+        length = float(cc.seg_len[segs].sum())
+        return zone_stats(name, kind, segs, np.isin(seg, segs) & measured, dev, r_loop, length,
+                          float(seg_measured[segs].sum()), (cc.a[segs[0]], cc.b[segs[-1]]), tolerance, shape, src)
+
+    def span_stats(name: str, segs: np.ndarray, lo: float, hi: float, src: str) -> ZoneResult:
+        """A user zone of the arc-length span ``lo``..``hi``: its samples and length are the span's,
+        not its segments', so it names the same stretch of contour on any tessellation."""
+        seen = measured_length(per, pos[measured], reach[measured], lo, hi)
+        return zone_stats(name, "user", segs, cc.in_span(pos, lo, hi) & measured, dev, r_loop, hi - lo, seen,
+                          (cc.point_at(lo), cc.point_at(hi)), tolerance, "", src)
 
     if nominal_zones is not None:
         edges = cc.nominal_zones([_coerce_zone(z) for z in nominal_zones])
@@ -391,9 +423,11 @@ def measure_contour(
     else:
         source = "mesh"
         if arc_correction:
-            cc.arc_deviation(p, seg, dev, corners)
+            cc.arc_deviation(p, seg, dev, corner_angle)
         results = [stats(name, "auto", segs, shape) for name, segs, shape in cc.auto_zones(corner_angle)]
     for zs in zones or ():
         z = _coerce_zone(zs)
-        results.append(stats(z.name, "user", cc.zone_segments(z), src=source))
+        segs, span = cc.zone_extent(z)
+        results.append(stats(z.name, "user", segs, src=source) if span is None
+                       else span_stats(z.name, segs, span[0], span[1], source))
     return ContourProfile(cc.loop, corners, r_loop, dev, q, seg, results, None if measured.all() else measured)

@@ -38,12 +38,14 @@ class Zone:
         Arc length interval ``(s0, s1)`` in mm along the CAD outer contour,
         measured from :attr:`DefectReport.cad_contour` ``[0]`` (the contour
         vertex with the smallest x, then y, then z) in the contour's direction;
-        ``s0 > s1`` wraps past the start. A segment belongs to the zone when its
-        midpoint does.
+        ``s0 > s1`` wraps past the start. The zone is that stretch exactly
+        (the samples whose closest contour point is in it), on any
+        tessellation.
     polyline : array_like, shape (k, 3) or (k, 2), optional
-        Points along the wanted stretch of contour (e.g. picked in the GUI); the
-        zone is the contour segments whose midpoints are within ``width`` of
-        the polyline.
+        Points along the wanted stretch of contour (e.g. picked in the GUI):
+        the contour segments whose midpoints are within ``width`` of the
+        polyline, and of those the stretch from the contour point nearest its
+        first point to that nearest its last (whole segments for one point).
     width : float
         Capture distance for ``polyline``, mm.
     shape, center, radius, axis, source
@@ -125,7 +127,8 @@ class ZoneResult:
         Those REG vertices (measured samples only).
     segments : ndarray of int64
         CAD contour segments of the zone (segment i joins ``cad_contour[i]``
-        and ``cad_contour[i + 1]``).
+        and ``cad_contour[i + 1]``); for a user zone of an arc interval or
+        a polyline, those its stretch overlaps (the first and last in part).
     length : float
         CAD contour length of the zone, mm.
     start, end : ndarray, shape (3,)
@@ -164,6 +167,30 @@ class ZoneResult:
     measured_length: float = float("nan")
 
 
+def _measured_intervals(per: float, position: np.ndarray, reach: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Disjoint stretches ``[lo, hi]`` (k,) of a closed contour of perimeter ``per`` within
+    ``reach`` (q,) of a measured sample at arc length ``position`` (q,), ascending."""
+    lo, hi = position - reach, position + reach
+    whole = (hi - lo) >= per
+    lo, hi = np.where(whole, 0.0, lo), np.where(whole, per, hi)
+    # An interval past either end of the closed contour wraps round it.
+    lo_all = np.r_[np.clip(lo, 0.0, per), np.where(lo < 0, lo + per, per), np.zeros(len(lo))]
+    hi_all = np.r_[np.clip(hi, 0.0, per), np.full(len(lo), per), np.where(hi > per, hi - per, 0.0)]
+    keep = hi_all > lo_all
+    lo_all, hi_all = lo_all[keep], hi_all[keep]
+    order = np.argsort(lo_all, kind="stable")
+    lo_all, hi_all = lo_all[order], hi_all[order]
+    run = np.maximum.accumulate(hi_all)
+    start = np.r_[True, lo_all[1:] > run[:-1]]
+    first = np.flatnonzero(start)
+    return lo_all[first], np.maximum.reduceat(hi_all, first)
+
+
+def _covered(x: np.ndarray, m_lo: np.ndarray, m_hi: np.ndarray) -> np.ndarray:
+    """Measured length (k,) within ``[0, x]`` for arc lengths ``x`` (k,), of stretches ``[m_lo, m_hi]``."""
+    return np.clip(x[:, None] - m_lo[None, :], 0.0, (m_hi - m_lo)[None, :]).sum(axis=1)
+
+
 def measured_lengths(arc: np.ndarray, position: np.ndarray, reach: np.ndarray) -> np.ndarray:
     """Length of each CAD contour segment within ``reach`` of a measured sample, mm.
 
@@ -184,39 +211,39 @@ def measured_lengths(arc: np.ndarray, position: np.ndarray, reach: np.ndarray) -
     per = float(arc[-1])
     if not len(position) or per <= 0:
         return np.zeros(len(arc) - 1)
-    lo, hi = position - reach, position + reach
-    whole = (hi - lo) >= per
-    lo, hi = np.where(whole, 0.0, lo), np.where(whole, per, hi)
-    # An interval past either end of the closed contour wraps round it.
-    lo_all = np.r_[np.clip(lo, 0.0, per), np.where(lo < 0, lo + per, per), np.zeros(len(lo))]
-    hi_all = np.r_[np.clip(hi, 0.0, per), np.full(len(lo), per), np.where(hi > per, hi - per, 0.0)]
-    keep = hi_all > lo_all
-    lo_all, hi_all = lo_all[keep], hi_all[keep]
-    order = np.argsort(lo_all, kind="stable")
-    lo_all, hi_all = lo_all[order], hi_all[order]
-    run = np.maximum.accumulate(hi_all)
-    start = np.r_[True, lo_all[1:] > run[:-1]]
-    first = np.flatnonzero(start)
-    m_lo, m_hi = lo_all[first], np.maximum.reduceat(hi_all, first)
-    covered = np.clip(arc[:, None] - m_lo[None, :], 0.0, (m_hi - m_lo)[None, :]).sum(axis=1)
-    return np.diff(covered)
+    return np.diff(_covered(arc, *_measured_intervals(per, position, reach)))
 
 
-def zone_stats(name: str, kind: str, segs: np.ndarray, point_seg: np.ndarray, dev: np.ndarray,
-               scan_ids: np.ndarray, measured: np.ndarray, seg_len: np.ndarray, seg_measured: np.ndarray,
-               ends: tuple[np.ndarray, np.ndarray], tolerance: float, shape: str = "",
-               source: str = "mesh") -> ZoneResult:
-    """Statistics of the measured samples assigned to the zone's CAD segments ``segs``.
+def measured_length(per: float, position: np.ndarray, reach: np.ndarray, lo: float, hi: float) -> float:
+    """Length of the contour stretch from arc length ``lo`` to ``hi`` within ``reach`` of a measured sample, mm.
 
-    ``point_seg``, ``dev``, ``scan_ids``, ``measured`` (q,) are per REG
-    contour sample; ``seg_len``, ``seg_measured`` (s,) per CAD contour
-    segment (:func:`measured_lengths`); ``ends`` the CAD segments' start and
-    end points, each (s, 3).
+    ``0 <= lo <= hi <= lo + per`` (``hi > per``: the stretch wraps past the
+    start); ``per``, ``position`` (q,) and ``reach`` (q,) as in
+    :func:`measured_lengths`.
     """
-    inz = np.isin(point_seg, segs) & measured
-    d = dev[inz]
-    length = float(seg_len[segs].sum())
-    seen = float(min(seg_measured[segs].sum(), length))
+    if not len(position) or per <= 0:
+        return 0.0
+    m_lo, m_hi = _measured_intervals(per, position, reach)
+    if hi <= per:
+        c = _covered(np.array([lo, hi]), m_lo, m_hi)
+        return float(c[1] - c[0])
+    c = _covered(np.array([lo, per, hi - per]), m_lo, m_hi)
+    return float(c[1] - c[0] + c[2])
+
+
+def zone_stats(name: str, kind: str, segs: np.ndarray, in_zone: np.ndarray, dev: np.ndarray,
+               scan_ids: np.ndarray, length: float, seen: float, ends: tuple[np.ndarray, np.ndarray],
+               tolerance: float, shape: str = "", source: str = "mesh") -> ZoneResult:
+    """Statistics of the REG contour samples in a zone.
+
+    ``in_zone`` (q,) marks the measured samples whose closest CAD contour
+    point is in the zone, ``dev`` and ``scan_ids`` (q,) are per sample;
+    ``segs`` are the zone's CAD segments, ``length`` its CAD contour length,
+    ``seen`` the part of it near a measured sample (:func:`measured_lengths`,
+    :func:`measured_length`), ``ends`` its first and last point, each (3,).
+    """
+    d = dev[in_zone]
+    seen = float(min(seen, length))
     frac = seen / length if length > 0 else (1.0 if d.size else 0.0)
     status = ("not measured" if frac < MIN_MEASURED_FRACTION or not d.size
               else "measured" if frac >= FULL_FRACTION else "partly measured")
@@ -226,6 +253,6 @@ def zone_stats(name: str, kind: str, segs: np.ndarray, point_seg: np.ndarray, de
     else:
         mean = med = lo = hi = float("nan")
         ok = False
-    a, b = ends
-    return ZoneResult(name, kind, int(d.size), mean, med, lo, hi, ok, scan_ids[inz], segs, length,
-                      a[segs[0]].copy(), b[segs[-1]].copy(), shape, source, status, seen)
+    return ZoneResult(name, kind, int(d.size), mean, med, lo, hi, ok, scan_ids[in_zone], segs, float(length),
+                      np.array(ends[0], dtype=np.float64), np.array(ends[1], dtype=np.float64), shape, source,
+                      status, seen)
