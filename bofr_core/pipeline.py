@@ -350,8 +350,11 @@ def refine_selected(result: SearchResult, settings: InspectionSettings, searched
 
     The selected member's parameters are registered once more on ``work``
     (a registrar of the method prepared on it), starting from its carried
-    registration; the other members are carried only (shown as searched).
-    Skipped, carrying only, when the search was cancelled.
+    registration when the search warm-starts this registrar (its ``register``
+    takes ``initial=``, as the search decides), from the scan otherwise (CPD:
+    a cold run with the same ``lam``, ``beta``, on both cores); the other
+    members are carried only (shown as searched). Skipped, carrying only, when
+    the search was cancelled or the refinement hit its time limit.
 
     Returns
     -------
@@ -371,13 +374,18 @@ def refine_selected(result: SearchResult, settings: InspectionSettings, searched
     # The time guard's per-evaluation limit, scaled to the finer mesh (a factorisation costs ~n^1.5) and
     # doubled (one cold registration, not a warm-started one): bofr_core.search._guard
     from .search._guard import EvaluationTimeout, guarded
+    from .search._nomad import _accepts
 
     limit = (result.time_guard or {}).get("evaluation_limit_s")
     ratio = max(1.0, work.n_vertices / max(searched.n_vertices, 1))
     limit = None if limit is None else 2.0 * limit * ratio ** 1.5
+    kwargs: dict[str, Any] = {"cancel": guarded(cancel, (limit, None))}
+    if search_settings(settings).warm_start and _accepts(fine, "initial"):  # the search's own rule
+        kwargs["initial"] = out[sel]
+    if settings.workers > 1 and _accepts(fine, "threads"):  # nothing else runs now; results do not depend on it
+        kwargs["threads"] = int(settings.workers)
     try:
-        reg = fine.register(dict(result.evaluations[sel].params), initial=out[sel],
-                            cancel=guarded(cancel, (limit, None)))
+        reg = fine.register(dict(result.evaluations[sel].params), **kwargs)
     except (Cancelled, EvaluationTimeout):  # keep the carried member, as a cancelled search keeps what it has
         return out
     out[sel] = np.asarray(reg.vertices, dtype=np.float64)

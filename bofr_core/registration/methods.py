@@ -102,6 +102,13 @@ class Method:
 # evaluations cost about 1 s each: with model searches off and blocks of 4 poll
 # points both cores work (case A1, 50 evaluations: 31-34 s instead of 48 s,
 # same member).
+# The CPD methods search the full registration mesh on purpose (search_triangles None): on a
+# copy simplified to 4,000 triangles the same (lam, beta) lands 2-14 mm (p95) away from the
+# full-resolution run, since CPD's converged sigma2 grows with the centroid spacing (2-4x) and
+# its regularisation is lam * sigma2, so the coarse search picks other members; with the
+# selected one refined cold on the full mesh, BOFR-2 took 0.55-0.60x the time (flat panel, A1)
+# but its fit p95 worsened on 5 of 6 cases (B 26 -> 566 um), and BOFR-1's C and D rows moved
+# (issue 11: benchmarks/results/bofr2_coarse_to_fine.md).
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
