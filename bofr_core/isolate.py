@@ -7,13 +7,18 @@ before anything is registered: the scan's connected pieces are judged
 against the CAD after a rigid fit of the most CAD-like large piece (a piece
 lying as a second layer over the part's footprint, outside the CAD's
 outline, far from it or tiny is not the part), then vertices joined to the
-part but beyond the CAD's outline are cut away. The result, an
+part but beyond the CAD's outline are cut away (and the fit refined on
+what is left). The result, an
 :class:`Isolation`, says which input vertices were left out and why; the
 inspection runs on the part alone (docs/isolate.md). Vertices the user
 excluded by hand (the GUI's box, ``exclude_vertices``) are left out first.
+
+(Over 500 lines: the steps share the thresholds and the fit, and each is a
+few short functions; the record :class:`Isolation` is the place to split.)
 """
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Callable, Optional, Sequence
 
@@ -41,6 +46,9 @@ SEED_SHARE = 0.25  # pieces with this share of the largest one's area ...
 SEED_CAD_SHARE = 0.5  # ... and of the CAD's, but at most SEED_CAD_MAX times it, are tried as the part
 SEED_CAD_MAX = 3.0  # (when none is, the piece whose area is nearest the CAD's)
 MAX_SEEDS = 3
+GYRATION_MAX = 1.25  # a seed whose in-plane radius of gyration exceeds the CAD's this much (a table ring: 1.4-2.3)
+JUDGE_POINTS = 500  # the other pieces are judged on about this many of their vertices each
+_OUTLINE_STEP = 1.0  # the CAD outline is sampled this finely (mm) to tell the vertices near it
 OVERLAP_SHARE = 0.5  # a piece with more of its points over the part's footprint is a second layer
 OUTSIDE_SHARE = 0.5  # ... or with more beyond the outline is outside the CAD
 STRAY_SHARE = 0.002  # pieces below this share of the vertices (or 10 vertices) are stray patches
@@ -239,26 +247,47 @@ def _align(mesh: Mesh, cad: Mesh, spec: str, align: bool, cad_query: SurfaceQuer
     return break_tie(al, mesh, cad, cad_query, cancel)  # ambiguous or near-ambiguous best fits only
 
 
-def _judge_pieces(scan: Mesh, labels: np.ndarray, k: int, cad: Mesh, cad_query: SurfaceQuery, align: bool,
-                  prepare: Prepare, outline: float, progress, cancel) -> tuple[list[dict], int, tuple]:
-    """Decide which pieces are the part: (pieces, seed piece, (prepared, aligned mesh, best fit) of the seed)."""
-    areas = np.bincount(labels[scan.faces[:, 0]], weights=scan.face_areas(), minlength=k)
-    counts = np.bincount(labels[labels >= 0], minlength=k)
+def _gyration(x: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Area-weighted radii of gyration of points ``x`` (k, 3) with weights ``w`` (k,) about their
+    centroid, largest first, shape (3,), mm."""
+    d = x - (w[:, None] * x).sum(axis=0) / w.sum()
+    cov = (d * w[:, None]).T @ d / w.sum()
+    return np.sqrt(np.maximum(np.linalg.eigvalsh(cov)[::-1], 0.0))
+
+
+def _seeds(scan: Mesh, labels: np.ndarray, k: int, areas: np.ndarray, cad: Mesh) -> list[int]:
+    """The pieces tried as the part (each is aligned): by area against the largest piece and the CAD,
+    then, of several, those no wider than the CAD (cheap: a table ring around the part passes the area
+    test but is 1.4-2.3 times as wide, and aligning it costs a full best fit)."""
     big = max(SEED_SHARE * areas.max(), SEED_CAD_SHARE * cad.area)
     fits = (areas >= big) & (areas <= SEED_CAD_MAX * cad.area)  # a piece far larger than the CAD is not the part
     seeds = [i for i in range(k) if fits[i]][:MAX_SEEDS] or [int(np.argmin(np.abs(np.log(areas / cad.area))))]
+    if len(seeds) > 1:
+        g_cad = GYRATION_MAX * _gyration(cad.vertices, cad.vertex_areas())[:2]
+        va = scan.vertex_areas()
+        narrow = [i for i in seeds if np.all(_gyration(scan.vertices[labels == i], va[labels == i])[:2] <= g_cad)]
+        seeds = narrow or seeds
+    return seeds
+
+
+def _judge_pieces(scan: Mesh, labels: np.ndarray, k: int, cad: Mesh, cad_query: SurfaceQuery, align: bool,
+                  prep: Callable[[np.ndarray], tuple[Any, Mesh]], outline: float, progress, cancel
+                  ) -> tuple[list[dict], int, tuple, tuple[np.ndarray, np.ndarray]]:
+    """Decide which pieces are the part: (pieces, seed piece, (prepared, aligned mesh, best fit) of the seed,
+    the in-plane residuals (m,) and closest CAD points (m, 3) of the seed's vertices after that fit)."""
+    areas = np.bincount(labels[scan.faces[:, 0]], weights=scan.face_areas(), minlength=k)
+    counts = np.bincount(labels[labels >= 0], minlength=k)
     best = None
-    for i in seeds:  # the piece the CAD fits best is the part (a big table ring fits it badly)
+    for i in _seeds(scan, labels, k, areas, cad):  # the piece the CAD fits best is the part
         check(cancel)
-        bundle, piece = prepare(submesh(scan, labels == i))
+        bundle, piece = prep(labels == i)
         al = _align(piece, cad, "best-fit", align, cad_query, None, cancel)
         if best is None or al.score < best[1][2].score:
             best = (i, (bundle, piece, al))
     seed, seed_fit = best
     al = seed_fit[2]
     emit(progress, Progress("align", 0, 1, f"the part is piece {seed + 1} of {k} (score {al.score:.3g} mm)"))
-    x_seed = al.apply(scan.vertices[labels == seed])
-    _, nrm_seed, foot_seed = _residuals(x_seed, cad_query)
+    tang_seed, nrm_seed, foot_seed = _residuals(_apply(al.transform, scan.vertices[labels == seed]), cad_query)
     edge = float(np.median(scan.edge_lengths())) if scan.n_faces else 1.0
     tree = cKDTree(foot_seed)
     normal_range = max(10.0, 3.0 * float(np.percentile(np.abs(nrm_seed), 95)))
@@ -269,8 +298,9 @@ def _judge_pieces(scan: Mesh, labels: np.ndarray, k: int, cad: Mesh, cad_query: 
             d.update(part=True, why="the part (best fit to the CAD)")
             pieces.append(d)
             continue
-        x = al.apply(scan.vertices[labels == i])
-        tang, nrm, foot = _residuals(x, cad_query)
+        idx = np.flatnonzero(labels == i)
+        idx = idx[::-(-len(idx) // JUDGE_POINTS)]  # shares and a median: an even subsample tells them
+        tang, nrm, foot = _residuals(_apply(al.transform, scan.vertices[idx]), cad_query)
         over = float(np.mean(tree.query(foot, distance_upper_bound=2.0 * edge)[0] < np.inf))
         outside = float(np.mean(tang > outline))
         far = float(np.median(np.abs(nrm)))
@@ -286,17 +316,16 @@ def _judge_pieces(scan: Mesh, labels: np.ndarray, k: int, cad: Mesh, cad_query: 
         else:
             d.update(part=True, why="another piece of the part")
         pieces.append(d)
-    return pieces, seed, seed_fit
+    return pieces, seed, seed_fit, (tang_seed, foot_seed)
 
 
 def _apply(T: np.ndarray, x: np.ndarray) -> np.ndarray:
     return x @ T[:3, :3].T + T[:3, 3]
 
 
-def _beyond_outline(part: Mesh, x: np.ndarray, cad_query: SurfaceQuery, hi: float) -> np.ndarray:
-    """Part vertices beyond the CAD outline: farther than ``hi`` in-plane, grown through the mesh into
-    neighbours farther than ``hi / 2`` (a tab joined to the edge goes whole, the edge itself stays)."""
-    tang, _, _ = _residuals(x, cad_query)
+def _beyond_outline(part: Mesh, tang: np.ndarray, hi: float) -> np.ndarray:
+    """Part vertices beyond the CAD outline: in-plane residual ``tang`` (m,) above ``hi``, grown through
+    the mesh into neighbours above ``hi / 2`` (a tab joined to the edge goes whole, the edge itself stays)."""
     out = tang > hi
     if not out.any():
         return out
@@ -307,6 +336,122 @@ def _beyond_outline(part: Mesh, x: np.ndarray, cad_query: SurfaceQuery, hi: floa
         if np.array_equal(grown, out):
             return out
         out = grown
+
+
+def _moved_residuals(v: np.ndarray, resid: tuple[np.ndarray, np.ndarray], T0: np.ndarray, T1: np.ndarray,
+                     cad_query: SurfaceQuery, low: float, outline: cKDTree) -> tuple[np.ndarray, np.ndarray]:
+    """The in-plane residuals (m,) and closest CAD points (m, 3) ``resid`` of vertices ``v`` (m, 3) at pose
+    ``T0``, brought to pose ``T1``.
+
+    Only vertices that could now exceed ``low`` (the cut's lower threshold) are queried again: a vertex
+    moving by ``s`` changes its in-plane residual by about ``s`` and its closest point by at most ``s``
+    more (1 mm of margin on top), and cannot cross the CAD's ``outline`` (a tree of points along its
+    boundary edges) from farther than that. The others keep theirs: they stay below ``low``.
+    """
+    tang, foot = resid
+    reach = 2.0 * np.linalg.norm(_apply(T1, v) - _apply(T0, v), axis=1) + 1.0
+    near = outline.query(foot, distance_upper_bound=float(reach.max()) + _OUTLINE_STEP)[0] < reach + _OUTLINE_STEP
+    redo = np.flatnonzero((tang + reach > low) & near)
+    tang, foot = tang.copy(), foot.copy()
+    if len(redo):
+        tang[redo], _, foot[redo] = _residuals(_apply(T1, v[redo]), cad_query)
+    return tang, foot
+
+
+def _cut_beyond(cand: np.ndarray, part: Mesh, fit: tuple, resid: tuple[np.ndarray, np.ndarray],
+                prep: Callable[[np.ndarray], tuple[Any, Mesh]], cad: Mesh, cad_query: SurfaceQuery, hi: float,
+                align: bool, cancel) -> tuple[np.ndarray, np.ndarray, Optional[np.ndarray]]:
+    """Cut the candidates' vertices beyond the CAD outline (:func:`_beyond_outline`) until that no longer
+    changes: a tab pulls the candidates' fit (its in-plane rows have full weight), which then misjudges
+    the part's edge, so each cut is judged again after a refinement of what is left from the last pose
+    (robust ICP: on the fit's hypothesis sample after the first cut, then on the whole part).
+
+    Parameters
+    ----------
+    cand : ndarray, shape (n,), bool
+        The candidates (the part's pieces), ``part`` their sub-mesh.
+    fit : tuple
+        ``(prepared, aligned mesh, alignment)`` of ``part``.
+    resid : tuple of ndarray
+        In-plane residuals (m,) and closest CAD points (m, 3) of ``part``'s vertices at the fit.
+
+    Returns
+    -------
+    keep : ndarray, shape (n,), bool
+        The part: the candidates not cut.
+    T : ndarray, shape (4, 4)
+        Its pose (the fit's when nothing was cut or ``align`` is False).
+    distance : ndarray or None
+        The last refinement's distances over ``prep(keep)``'s aligned mesh, (p,) mm; None when not refined.
+    """
+    from .align._icp import icp
+    from .align._sample import sheet_sample
+    from .align._tiebreak import _polyline_samples, refine
+    from .align._transforms import homogeneous
+    from .align.best_fit import N_CONTOUR, N_SUBSAMPLE
+
+    idx = np.flatnonzero(cand)
+    T = fit[2].transform
+    out = _beyond_outline(part, resid[0], hi)
+    if not out.any() or not align:  # nothing beyond (the clean scan), or nothing can move
+        keep = cand.copy()
+        keep[idx[out]] = False
+        return keep, T, None
+    outline = cKDTree(_polyline_samples(cad, cad.vertices, _OUTLINE_STEP))
+    mesh = fit[1]  # its hypothesis sample, each point standing for its closest part vertex
+    s_idx, s_w = sheet_sample(mesh, mesh.vertex_areas(), N_SUBSAMPLE, N_CONTOUR)
+    s_pts = mesh.vertices[s_idx]
+    s_part = cKDTree(part.vertices).query(s_pts)[1]
+    q = copy.copy(cad_query)
+    q.k = int(max(q.k, min(16, len(q.faces))))  # as align_rigid: more first-pass candidates, same answers
+    floor = max(float(np.median(mesh.edge_lengths())), 1e-3 * cad.size)
+    prev, exact, d = None, False, None
+    for _ in range(6):
+        if exact and np.array_equal(out, prev):
+            break
+        if np.count_nonzero(out) > MAX_EXCLUDED * len(out):  # mostly beyond: not refined, the scan is refused
+            keep = cand.copy()
+            keep[idx[out]] = False
+            return keep, T, None
+        exact, prev = prev is not None, out  # the first cut's pose on the sample, then on the whole part
+        keep = cand.copy()
+        keep[idx[out]] = False
+        if exact:
+            T1, d = refine(prep(keep)[1], T, cad, cad_query, cancel)
+        else:
+            m = ~out[s_part]
+            R, t, _, _, _ = icp(s_pts[m], s_w[m], T[:3, :3], T[:3, 3], q, 50, 1e-4 * cad.size, floor, cancel)
+            T1 = homogeneous(R, t)
+        resid = _moved_residuals(part.vertices, resid, T, T1, cad_query, 0.5 * hi, outline)
+        T = T1
+        out = _beyond_outline(part, resid[0], hi)
+    keep = cand.copy()
+    keep[idx[prev]] = False  # the last set refined (the loop ends on a refinement of the whole part)
+    return keep, T, d
+
+
+def _refined_fit(al: "AlignmentResult", T: np.ndarray, d: np.ndarray, mesh: Mesh, cut: int, cad: Mesh,
+                 cad_query: SurfaceQuery, cancel) -> "AlignmentResult":
+    """The best fit ``al`` of the candidates moved to ``T``, its refinement on the part ``mesh`` after
+    ``cut`` vertices beyond the outline were cut (``d``: the refinement's last distances, (p,) mm).
+
+    The hypotheses, the choice and the scores stay as the best fit of the candidates made them (the
+    cut is a few edge rows: it does not change which pose is right); the boundary tie-break runs again,
+    on the part, only when it ran on the candidates without a clear verdict.
+    """
+    from .align._sample import weighted_median
+    from .align._tiebreak import break_tie
+
+    recs = [dict(h) for h in al.hypotheses]
+    for h in recs:
+        if h.get("chosen"):
+            h["refined_on_part"] = f"refined again after {cut} vertices beyond the CAD outline were cut"
+    area = mesh.vertex_areas()
+    out = replace(al, transform=T, hypotheses=recs, rms_mm=float(np.sqrt((area * d * d).sum() / area.sum())),
+                  median_mm=weighted_median(d, area))
+    if any(h.get("chosen_by") for h in recs):  # the tie-break reached a verdict: it stands
+        return out
+    return break_tie(out, mesh, cad, cad_query, cancel)  # ambiguous or near-ambiguous best fits only
 
 
 def _coverage(part: Mesh, x: np.ndarray, cad: Mesh) -> float:
@@ -376,7 +521,9 @@ def select_part(
     PartSelection
         When nothing is left out, ``part`` is ``scan`` itself, prepared and
         aligned once, as without this step (only an ambiguous best fit may
-        change, by the tie-break).
+        change, by the tie-break). When vertices beyond the outline were cut,
+        ``alignment`` is the candidates' best fit refined on the part (not a
+        second best fit; :func:`_cut_beyond`).
 
     Raises
     ------
@@ -386,7 +533,6 @@ def select_part(
         less than 30 % of it after the best fit); ``exclude`` names a vertex
         the scan does not have, or every vertex.
     """
-    from .align._tiebreak import refine
     from .simplify import simplify
 
     user = user_mask(scan, exclude)
@@ -403,6 +549,16 @@ def select_part(
             c = simplify(m, max_scan_triangles)
             return c, c
 
+    prepared: dict[bytes, tuple[Any, Mesh]] = {}
+
+    def prep(keep: np.ndarray) -> tuple[Any, Mesh]:
+        """``prepare`` of the scan's vertices ``keep`` (n,), once per set: the seed, the loop's sets and
+        the final part are often the same."""
+        key = np.packbits(keep).tobytes()
+        if key not in prepared:
+            prepared[key] = prepare(submesh(scan, keep))
+        return prepared[key]
+
     cq = cad_query if cad_query is not None else SurfaceQuery(cad)
     n = scan.n_vertices
     outline = max(OUTLINE_MM, OUTLINE_TOLERANCES * float(tolerance))
@@ -413,42 +569,41 @@ def select_part(
     reason[labels < 0] = LOOSE
     pieces: list[dict] = []
     fit = None
-    seed = 0
+    resid = None
     if k > 1:
-        pieces, seed, seed_fit = _judge_pieces(scan, labels, k, cad, cq, align, prepare, outline, progress, cancel)
+        pieces, seed, seed_fit, seed_resid = _judge_pieces(scan, labels, k, cad, cq, align, prep, outline, progress,
+                                                           cancel)
         for p in pieces:
             if not p["part"]:
                 reason[labels == p["piece"]] = SEPARATE
         if alignment == "best-fit" and np.array_equal(reason == 0, labels == seed):
-            fit = seed_fit  # the part is the seed: its alignment is the one wanted
+            fit, resid = seed_fit, seed_resid  # the part is the seed: its alignment is the one wanted
     check(cancel)
     _refuse_mostly_clutter(scan, reason)
-    part = submesh(scan, reason == 0)
-    if fit is None:
-        bundle, mesh = prepare(part)
-        fit = (bundle, mesh, _align(mesh, cad, alignment, align, cq, progress, cancel))
-    # Vertices joined to the part beyond the CAD outline, judged with a fit of what is left, again
-    # until that no longer changes (a tab pulls the first fit, which then misjudges the part's edges):
-    # cheap refinements in between, the full alignment once more at the end if the part changed.
     cand = reason == 0
-    aligned_set = cand.copy()
-    T = fit[2].transform
-    for _ in range(5):
-        beyond = np.zeros(n, bool)
-        beyond[np.flatnonzero(cand)] = _beyond_outline(part, _apply(T, part.vertices), cq, outline)
-        keep = cand & ~beyond
-        if np.array_equal(keep, aligned_set):
-            break
-        aligned_set = keep
-        T = refine(prepare(submesh(scan, keep))[1], T, cad, cq, cancel)[0] if align else T
+    part = submesh(scan, cand)
+    if fit is None:
+        bundle, mesh = prep(cand)
+        fit = (bundle, mesh, _align(mesh, cad, alignment, align, cq, progress, cancel))
+    if resid is None:
+        tang, _, foot = _residuals(_apply(fit[2].transform, part.vertices), cq)
+        resid = (tang, foot)
+    # Vertices joined to the part beyond the CAD outline are cut; the last refinement of what is left
+    # is the part's best fit (a datum alignment is made again on the part).
+    aligned_set, T, d_last = _cut_beyond(cand, part, fit, resid, prep, cad, cq, outline, align, cancel)
+    reason[cand & ~aligned_set] = BEYOND
+    _refuse_mostly_clutter(scan, reason)
     if not np.array_equal(aligned_set, cand):  # part: the candidates until here
         part = submesh(scan, aligned_set)
-        bundle, mesh = prepare(part)
-        fit = (bundle, mesh, _align(mesh, cad, alignment, align, cq, progress, cancel))
+        bundle, mesh = prep(aligned_set)
+        if alignment == "best-fit" and d_last is not None:
+            al = _refined_fit(fit[2], T, d_last, mesh, int(np.count_nonzero(cand & ~aligned_set)), cad, cq, cancel)
+            emit(progress, Progress("align", 1, 1, f"refined on the part: rms {al.rms_mm:.4g} mm"))
+        else:
+            al = _align(mesh, cad, alignment, align, cq, progress, cancel)
+        fit = (bundle, mesh, al)
     al = fit[2]
-    reason[cand & ~aligned_set] = BEYOND
     iso = Isolation(reason, tuple(pieces), {"outline_mm": outline, "outline_grow_mm": 0.5 * outline})
-    _refuse_mostly_clutter(scan, reason)
     if part.n_faces == 0:
         raise InputError(f"scan {scan.name or ''}: nothing of it is the part; check that it is a scan of this CAD")
     cover = _coverage(part, al.apply(part.vertices), cad)

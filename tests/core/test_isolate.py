@@ -47,7 +47,11 @@ def test_clutter_is_found_exactly_and_the_part_aligned_as_without_it(name):
     assert np.all(iso.reason[c.clutter_vertex_ids.get("bars", c.clutter_vertex_ids.get("table"))] == SEPARATE)
     ref = select_part(clean.scan, clean.cad, cad_query=q, max_scan_triangles=SMALL)
     assert np.array_equal(sel.part.vertices, ref.part.vertices)
-    assert np.array_equal(sel.alignment.transform, ref.alignment.transform)
+    if name == "R2":  # nothing cut: the part is the seed piece, aligned as the clean scan is
+        assert np.array_equal(sel.alignment.transform, ref.alignment.transform)
+    else:  # the tab cut: the seed's fit refined on the part, not aligned again (within the ICP's tolerance)
+        moved = np.linalg.norm(sel.alignment.apply(ref.part.vertices) - ref.alignment.apply(ref.part.vertices), axis=1)
+        assert moved.max() < 0.002
 
 
 def test_clean_scan_is_left_whole_and_its_ambiguous_pose_resolved():
