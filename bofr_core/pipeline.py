@@ -450,7 +450,7 @@ def member_result(
     defects = identify_defects(
         registered, cad, cad_query=cad_query, tolerance=settings.tolerance,
         alpha=settings.alpha, vertex_strain=crit.vertex_strain, zones=settings.zones or None,
-        nominal_holes=holes, nominal_zones=edges,
+        nominal_holes=holes, nominal_zones=edges, aligned_vertices=aligned_scan.vertices,
     )
     emit(progress, Progress("defects", 1, 1, "done"))
     return MemberResult(index=int(index), registered=registered, criteria=crit, defects=defects)

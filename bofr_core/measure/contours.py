@@ -341,6 +341,7 @@ def measure_contour(
     corner_angle: float = DEFAULT_CORNER_ANGLE_DEG,
     arc_correction: bool = True,
     nominal_zones: Optional[Sequence[ZoneSpec]] = None,
+    aligned_vertices: Optional[np.ndarray] = None,
     _boundary: Optional[BoundaryModel] = None,
     _edges: Optional[ScanEdges] = None,
 ) -> Optional[ContourProfile]:
@@ -366,6 +367,12 @@ def measure_contour(
         and, for arcs, the exact circle): they replace the automatic zones, and
         the arcs are measured against their exact circles instead of circles
         estimated from the mesh.
+    aligned_vertices : ndarray, shape (n, 3), optional
+        REG's scan as rigidly aligned, before registration: a boundary edge
+        that runs along the CAD's edge there or in REG is the part's own, not
+        a cut (``also`` of :func:`~bofr_core.measure.coverage.scan_edges`; a
+        registration that pulls the edge millimetres off the CAD's, like a
+        poor CPD member, would otherwise leave its zones "not measured").
 
     Returns
     -------
@@ -392,7 +399,7 @@ def measure_contour(
     p = registered.vertices[r_loop]
     seg, q, dev = cc.deviation(p)
     corners = contour_corners(cc.a, corner_angle)
-    ed = _edges if _edges is not None else scan_edges(registered, cad)
+    ed = _edges if _edges is not None else scan_edges(registered, cad, also=aligned_vertices)
     measured = ~ed.vertex_cut[r_loop]
     arc, per = cc.arc, float(cc.arc[-1])
     pos = arc[seg] + np.minimum(np.linalg.norm(q - cc.a[seg], axis=1), cc.seg_len[seg])

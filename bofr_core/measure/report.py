@@ -193,6 +193,7 @@ def identify_defects(
     arc_correction: bool = True,
     nominal_holes: Optional[Sequence[NominalHole]] = None,
     nominal_zones: Optional[Sequence[ZoneSpec]] = None,
+    aligned_vertices: Optional[np.ndarray] = None,
     progress: Optional[ProgressCallback] = None,
     cancel: Optional[CancelToken] = None,
 ) -> DefectReport:
@@ -229,6 +230,10 @@ def identify_defects(
     nominal_holes, nominal_zones : optional
         Exact nominal holes and contour edges (e.g. from the B-rep), see
         :func:`measure_holes` and :func:`measure_contour`; default: from the CAD mesh.
+    aligned_vertices : ndarray, shape (n, 3), optional
+        The same scan as rigidly aligned, before registration: see
+        :func:`measure_contour` (a poor registration must not turn the part's
+        own edge into a "cut" whose zones are not measured).
     progress, cancel : optional
         Progress callback and cancel token.
 
@@ -261,7 +266,8 @@ def identify_defects(
     check(cancel)
     emit(progress, Progress("defects", 3, total, "contour profile"))
     prof = measure_contour(registered, cad, tolerance=tolerance, zones=zones, corner_angle=corner_angle,
-                           arc_correction=arc_correction, nominal_zones=nominal_zones, _boundary=bm)
+                           arc_correction=arc_correction, nominal_zones=nominal_zones,
+                           aligned_vertices=aligned_vertices, _boundary=bm)
     emit(progress, Progress("defects", 4, total, "done"))
     empty_i = np.zeros(0, dtype=np.int64)
     return DefectReport(

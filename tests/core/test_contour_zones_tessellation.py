@@ -118,3 +118,22 @@ def test_user_zone_is_its_stretch_on_any_tessellation(zone: Zone) -> None:
         np.testing.assert_allclose(z.start, [A, 0, 0], atol=1e-9)
         np.testing.assert_allclose(z.end, [B, 0, 0], atol=1e-9)
     assert len(set(found)) == 1
+
+
+def test_poor_registration_does_not_turn_the_parts_edge_into_a_cut() -> None:
+    """A registration that pulls the part's own bottom edge 8 mm off the CAD's (a poor CPD member)
+    left every zone there "not measured", as if the edge were an occlusion's rim; with the scan as
+    aligned before registration (on the CAD's edge) it is the part's edge and is measured."""
+    cad = _plate(5.0, 5.0)
+    aligned = _mesh(np.vstack([_side((0, 0), (100, 0), 1.0), _side((100, 0), (100, 60), 1.0),
+                               _side((100, 60), (0, 60), 1.0), _side((0, 60), (0, 0), 1.0)]), 1.0)
+    v = aligned.vertices.copy()
+    v[:, 1] -= 8.0 * np.clip(1.0 - v[:, 1] / 20.0, 0.0, 1.0)  # the bottom 8 mm out, the top in place
+    reg = aligned.copy(vertices=v)
+    zone = Zone("bottom", arc_interval=(20.0, 80.0))
+    alone = next(z for z in measure_contour(reg, cad, zones=[zone]).zones if z.kind == "user")
+    assert alone.status == "not measured"  # the old behaviour, still what REG alone says
+    z = next(z for z in measure_contour(reg, cad, zones=[zone], aligned_vertices=aligned.vertices).zones
+             if z.kind == "user")
+    assert z.status != "not measured" and z.n_points > 50
+    assert z.median == pytest.approx(8.0, abs=0.05)  # what the registration did, measured, not hidden
