@@ -55,7 +55,8 @@ def defect_lines(rows: list[dict], column: str, heading: Callable[[str], str] = 
         per = {r[column]: {d["id"]: d for d in r["defects"]} for r in rows if r["case"] == case}
         for i, d0 in next(iter(per.values())).items():
             found = [per.get(c, {}).get(i) for c in cols]
-            cells = ["-" if d is None else f"{1000 * d['eda_mm']:.0f} ({d['error_um']:.0f})" for d in found]
+            cells = ["-" if d is None else "NOT MEASURED" if d["error_um"] != d["error_um"]  # NaN: no estimate
+                     else f"{1000 * d['eda_mm']:.0f} ({d['error_um']:.0f})" for d in found]
             lines.append(f"| {case} | {i} | {1000 * d0['kda_mm']:.0f} | " + " | ".join(cells) + " |")
     return lines
 

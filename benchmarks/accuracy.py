@@ -20,7 +20,10 @@ registered scan's distance to the CAD, excluding defect vertices.
 
 Targets (issue 4) for the default method on every case: every hole and
 contour defect within 100 um, SAE <= 50 um, zero-amplitude defects below
-50 um, dents within 100 um, fit p95 <= 40 um.
+50 um, dents within 100 um, fit p95 <= 40 um. A defect the inspection gave
+no estimate of (a hole with no matching loop on the registered scan, a zone
+with no contour sample) is listed as not measured and misses its targets; the
+worst errors, MAE and SAE are over the defects measured.
 
 The real-scan cases (issue 10: R1-R5, S1, S2, see docs/synthetic.md) are
 scored the same way on the part alone: the inspection leaves out the
@@ -85,10 +88,10 @@ def rigid_only(cad_path: Path, scan_path: Path, zones: list[dict]):
 
 
 def _worst(errors) -> float:
-    """The largest error, NaN when any defect was not measured (a missing hole): Python's ``max``
-    would skip a NaN that does not come first and hide it."""
-    e = list(errors)
-    return float("nan") if not e or any(np.isnan(v) for v in e) else float(max(e))
+    """The largest error of the defects that were measured (NaN when none was): one not measured
+    (a hole not found on the registered scan) is counted apart, in ``not_measured``, as a miss."""
+    e = [v for v in errors if np.isfinite(v)]
+    return float(max(e)) if e else float("nan")
 
 
 def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None = None) -> dict:
@@ -119,21 +122,25 @@ def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None =
             c = np.asarray(d.params["centre"])
             h = min(defects.holes, key=lambda h: np.linalg.norm(np.asarray(h.nominal_center) - c))
             eda = float(h.deviation)
+            why = f"hole {h.name} not found on the registered scan" if h.missing else "hole deviation NaN"
         elif d.kind == "contour":
             name = d.zone if d.zone.startswith("contour") else f"contour-{d.zone}"
             eda = float(zones[name].median)
+            why = f"zone {name} {zones[name].status}: no contour sample on the registered scan"
         else:  # dent: peak signed deviation over its vertices, along the dent's sign
             dev = defects.deviation[ids]
             sign = np.sign(d.params.get("height_mm", d.amplitude_mm)) or 1.0
             eda = float(np.max(sign * dev)) if len(ids) else float("nan")
+            why = "no dent vertex kept by the inspection"
             kda_v = np.abs(case.kda[part_index[ids]])
             per_vertex_err.append(np.abs(kda_v - sign * dev))
         kda = float(d.amplitude_mm)
         err = abs(kda - eda)
-        if d.kind != "dent":
+        why = None if np.isfinite(eda) else why  # the inspection gave no estimate: a miss, counted apart
+        if d.kind != "dent" and why is None:
             per_vertex_err.append(np.full(len(ids), err))
         rows.append({"id": d.id, "kind": d.kind, "zone": d.zone, "kda_mm": kda, "eda_mm": eda,
-                     "error_um": 1000 * err, "mae": err / TOL})
+                     "error_um": 1000 * err, "mae": err / TOL, "not_measured": why})
     defect_vertices |= case.kda > 0
     errs = np.concatenate(per_vertex_err) if per_vertex_err else np.zeros(1)
     fit_vertices = ~defect_vertices[part_index] & ~clutter[part_index]
@@ -141,13 +148,16 @@ def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None =
     holes_contours = [r for r in rows if r["kind"] != "dent"]
     zero = [r for r in rows if r["kda_mm"] == 0]
     dents = [r for r in rows if r["kind"] == "dent"]
+    maes = [r["mae"] for r in rows if np.isfinite(r["mae"])]
     return {
         "defects": rows,
         "worst_hole_contour_um": _worst(r["error_um"] for r in holes_contours),
         "worst_zero_um": _worst(r["error_um"] for r in zero),
         "worst_dent_um": _worst(r["error_um"] for r in dents),
-        "mae_max": max(r["mae"] for r in rows),
-        "mae_mean": float(np.mean([r["mae"] for r in rows])),
+        # defects with no estimate (a miss for every target they take part in), e.g. "hole-A: hole H3 not found ..."
+        "not_measured": [f"{r['id']}: {r['not_measured']}" for r in rows if r["not_measured"]],
+        "mae_max": max(maes) if maes else float("nan"),
+        "mae_mean": float(np.mean(maes)) if maes else float("nan"),
         "sae_um": 1000 * float(np.percentile(errs, 95)),
         "fit_p95_um": 1000 * fit,
         "excluded": int(n - len(part_index)),
@@ -158,12 +168,15 @@ def score(case, defects, reg_to_cad: np.ndarray, part_index: np.ndarray | None =
 
 
 def targets_met(s: dict) -> dict:
-    """The issue's targets, each True/False."""
+    """The issue's targets, each True/False; a defect not measured misses its targets."""
+    miss = {r["id"] for r in s["defects"] if not np.isfinite(r["error_um"])}
+    kinds = {r["kind"] for r in s["defects"] if r["id"] in miss}
+    zero_missed = any(r["kda_mm"] == 0 for r in s["defects"] if r["id"] in miss)
     return {
-        "hole_contour<=100um": s["worst_hole_contour_um"] <= 100,
-        "sae<=50um": s["sae_um"] <= 50,
-        "zero<50um": not (s["worst_zero_um"] >= 50),
-        "dent<=100um": not (s["worst_dent_um"] > 100),
+        "hole_contour<=100um": s["worst_hole_contour_um"] <= 100 and not kinds - {"dent"},
+        "sae<=50um": s["sae_um"] <= 50 and not miss,
+        "zero<50um": not (s["worst_zero_um"] >= 50) and not zero_missed,
+        "dent<=100um": not (s["worst_dent_um"] > 100) and "dent" not in kinds,
         "fit_p95<=40um": s["fit_p95_um"] <= 40,
     }
 
@@ -231,14 +244,26 @@ def table(rows: list[dict]) -> str:
         "| fit p95 (um) | paper BOFR-2 worst (um) | time (s) | targets |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def worst(r: dict, key: str, keep) -> str:
+        """The worst measured error, and the defects of that column that were not measured (a miss)."""
+        miss = [d["id"] for d in r["defects"] if keep(d) and not np.isfinite(d["error_um"])]
+        return f"{r[key]:.0f}" + (f" + NOT MEASURED: {', '.join(miss)}" if miss else "")
+
     for r in rows:
         met = r["targets"]
         ok = "all met" if all(met.values()) else "missed: " + ", ".join(k for k, v in met.items() if not v)
         lines.append(
-            f"| {r['case']} | {r['method']} | {r['worst_hole_contour_um']:.0f} | {r['worst_zero_um']:.0f} | "
-            f"{r['worst_dent_um']:.0f} | {100 * r['mae_max']:.1f} % | {r['sae_um']:.0f} | {r['fit_p95_um']:.0f} | "
+            f"| {r['case']} | {r['method']} | {worst(r, 'worst_hole_contour_um', lambda d: d['kind'] != 'dent')} | "
+            f"{worst(r, 'worst_zero_um', lambda d: d['kda_mm'] == 0)} | "
+            f"{worst(r, 'worst_dent_um', lambda d: d['kind'] == 'dent')} | {100 * r['mae_max']:.1f} % | "
+            f"{r['sae_um']:.0f} | {r['fit_p95_um']:.0f} | "
             f"{PAPER_BOFR2_WORST_UM.get(r['case'], '-')} | {r['seconds']:.1f} | {ok} |"
         )
+    missed = [f"{r['case']} {r['method']}: {m}" for r in rows for m in r.get("not_measured", ())]
+    if missed:
+        lines += ["", "Not measured (a miss; the worst errors, MAE and SAE above are over the defects measured):", ""]
+        lines += [f"- {m}" for m in missed]
     lines += ["", "Per defect, known amplitude (KDA) and estimated amplitude (EDA), um:", ""]
     lines += defect_lines(rows, "method", lambda m: f"{m} EDA (err)")
     real = [r for r in rows if r.get("conditions") or r["case"] in PAIRS]
