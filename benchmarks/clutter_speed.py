@@ -64,6 +64,9 @@ def _pairs() -> list[tuple[str, dict, dict]]:
         ("S2.s2.pose", _v("S2.s2.pose.touching", "S2", 2, pose=True, clutter="touching"),
          _v("S2.s2.pose", "S2", 2, pose=True)),
         ("S1.s1", _v("S1.s1.bars+table", "S1", 1, clutter="bars,table"), _v("S1.s1", "S1", 1)),
+        # held_out.py's own twins
+        ("R3.s2.pose", _v("R3.s2.pose.table+touching", "R3", 2, pose=True), _v("R1.s2.pose", "R1", 2, pose=True)),
+        ("R2.s1", _v("R2.s1.bars", "R2", 1), _v("R1.s1", "R1", 1)),
     ]
 
 
