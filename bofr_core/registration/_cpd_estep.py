@@ -35,7 +35,7 @@ _TINY_C = 1e-30                   # below this the outlier term cannot rescue un
 _EXP_FLOOR = -700.0
 # The dense E-step's exponentials are taken in float32, where numpy has a SIMD
 # exp on AVX2 (float64 has one only with AVX-512F): 6x faster here (8M entries:
-# 11 ms against 67 ms) and the dense E-step ~2x. The exponents are formed and
+# 11 ms against 67 ms; a whole 50-evaluation BOFR-2 search 1.3x less CPU). The exponents are formed and
 # every sum is taken in float64, so the only change is the rounding of each
 # entry (relative 2^-24 |x| from the exponent, 1 ulp from exp: ~1e-7 on the
 # entries that carry weight). float32 exp leaves its fast path and loses
