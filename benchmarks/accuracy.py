@@ -45,7 +45,6 @@ the README quotes) and prints the table.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -57,6 +56,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from bofr_core.criteria import evaluate  # noqa: E402
+from bofr_core.files import atomic_write_text, to_json  # noqa: E402
 from bofr_core.measure import identify_defects  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
@@ -299,9 +299,10 @@ def main() -> None:
     cmd = "python benchmarks/accuracy.py " + " ".join(sys.argv[1:])
     cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                 if ln.startswith("model name")), "unknown") if Path("/proc/cpuinfo").exists() else "unknown"
-    stem.with_suffix(".json").write_text(json.dumps({"command": cmd.strip(), "units": "um unless stated",
-                                                     "cpu": cpu, "rows": rows}, indent=1, default=float) + "\n")
-    stem.with_suffix(".md").write_text(f"Command: `{cmd.strip()}`\n\n" + md)
+    # to_json: strict JSON, a not-measured defect's NaN written as null
+    atomic_write_text(stem.with_suffix(".json"), to_json({"command": cmd.strip(), "units": "um unless stated",
+                                                         "cpu": cpu, "rows": rows}))
+    atomic_write_text(stem.with_suffix(".md"), f"Command: `{cmd.strip()}`\n\n" + md)
 
 
 if __name__ == "__main__":

@@ -56,6 +56,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bofr_core.files import atomic_write_text, to_json  # noqa: E402
 from bofr_core.pipeline import InspectionSettings, run_inspection  # noqa: E402
 from bofr_core.proximity import SurfaceQuery  # noqa: E402
 from bofr_core.session import result_dict  # noqa: E402
@@ -320,22 +321,14 @@ def write(stem: Path, cmd: str, cpu: str, rows: list[dict], start: str, end: Opt
                        "seconds_per_1000_vertices": S_PER_KVERT, "point_cloud_vs_mesh_um": POINTS_UM,
                        "clutter_vs_clean_um": CLUTTER_UM},
            "rows": rows}
-    stem.with_suffix(".json").write_text(json.dumps(doc, indent=1, default=_json_default) + "\n")
+    atomic_write_text(stem.with_suffix(".json"), to_json(doc))   # strict JSON: a NaN is written as null
     head = (f"Command: `{cmd}`\n\nCPU: {cpu}\n\nuptime at start: `{start}`\n\nuptime at end: `{end or '(running)'}`\n\n"
             f"Default method and budget of `run_inspection`; wall time: the fastest of each variant's runs "
             f"(`wall_seconds_all` in the JSON); targets: clean <= {CLEAN_UM:.0f} um worst hole/contour, "
             f"real-scan kinds <= {REAL_UM:.0f} um hole/contour and dent, <= {S_PER_KVERT} s per 1,000 scan vertices; "
             f"twins: point cloud within {POINTS_UM:.0f} um of its mesh, clutter within {CLUTTER_UM:.0f} um of the "
             f"clutter-free scan and no slower.\n\n")
-    stem.with_suffix(".md").write_text(head + table(rows))
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return float(o)
+    atomic_write_text(stem.with_suffix(".md"), head + table(rows))
 
 
 def main() -> None:
