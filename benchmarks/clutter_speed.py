@@ -18,7 +18,10 @@ their ratio (and the ratio of the isolation-and-alignment stage,
 vertex, and the answer on the part against the clean scan's: the largest
 difference of an estimated defect amplitude (holes, contour zones, dents) and
 the p95 / max difference of a registered part vertex, um
-(:func:`accuracy.compare`).
+(:func:`accuracy.compare`), and per stage of ``insp.timing`` the median
+clutter minus clean time: on a shared machine the search and the
+registration move by +-0.4 s between runs, the isolation and alignment
+stage (``align_s``) by a few hundredths, so that is the figure to compare.
 
 ``--code current,DIR`` runs the children on other trees too (``current``: this
 one; ``DIR``: a folder holding ``bofr_core``, e.g. a copy of the tree before a
@@ -126,6 +129,7 @@ def _summary(pid: str, tree: str, clutter_case: Any, runs: dict[str, list[dict]]
             "clean_cpu_s": _median([x["cpu_s"] for x in k]), "clutter_cpu_s": _median([x["cpu_s"] for x in c]),
             "ratio_cpu": _median([x["cpu_s"] for x in c]) / _median([x["cpu_s"] for x in k]),
             "clean_align_s": align["clean"], "clutter_align_s": align["clutter"],
+            "stage_difference_s": _stage_difference(runs),
             "wall_s_runs": {r: [x["wall_s"] for x in runs[r]] for r in runs},
             "excluded": len(truth) - len(kept), "clutter_vertices": int(truth.sum()), "excluded_wrongly": wrongly,
             "clutter_kept": clutter_kept, "versus_clean": vs,
@@ -133,6 +137,19 @@ def _summary(pid: str, tree: str, clutter_case: Any, runs: dict[str, list[dict]]
             "worst_dent_um": {r: scores[r]["worst_dent_um"] for r in scores},
             "alignment": {r: runs[r][0]["alignment"] for r in runs},
             "deterministic": all(_same(x, runs[r][0]) for r in runs for x in runs[r])}
+
+
+def _stage_difference(runs: dict[str, list[dict]]) -> dict[str, float]:
+    """Median clutter minus median clean time per stage of ``insp.timing`` (plus ``write_s``, the outputs,
+    and ``outside_s``, the child's time outside the inspection and the outputs: mostly imports), s."""
+    def med(role: str, key: str) -> float:
+        return _median([x["timing"].get(key, x.get(key, 0.0)) for x in runs[role]])
+
+    keys = [k for k in runs["clean"][0]["timing"] if k.endswith("_s") and k != "total_s"] + ["write_s"]
+    out = {k: med("clutter", k) - med("clean", k) for k in keys}
+    out["outside_s"] = (_median([x["process_s"] - x["inspection_s"] - x["write_s"] for x in runs["clutter"]])
+                        - _median([x["process_s"] - x["inspection_s"] - x["write_s"] for x in runs["clean"]]))
+    return out
 
 
 def _same(a: dict, b: dict) -> bool:
@@ -161,6 +178,10 @@ def _md(doc: dict) -> str:
                      f"{r['clutter_align_s']:.2f} | {r['excluded']} ({r['excluded_wrongly']} / {r['clutter_kept']}) | "
                      f"{v['max_eda_difference_um']:.2g} | {v['p95_vertex_difference_um']:.2g} / "
                      f"{v['max_vertex_difference_um']:.2g} | {'yes' if r['deterministic'] else 'NO'} |")
+    lines += ["", "Per stage, median clutter minus median clean (s; `align_s` is the isolation and the alignment, "
+              "`simplify_s` the simplification, `outside_s` the child process outside the inspection and the outputs):", ""]
+    lines += [f"- {r['pair']} {r['tree']}: " + ", ".join(f"{k} {v:+.3f}" for k, v in r["stage_difference_s"].items())
+              for r in rows]
     lines += ["", "Runs (s): " + "; ".join(f"{r['pair']} {r['tree']}: clean {r['wall_s_runs']['clean']}, clutter "
                                            f"{r['wall_s_runs']['clutter']}" for r in rows)]
     return "\n".join(lines) + "\n"

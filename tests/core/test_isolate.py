@@ -35,11 +35,22 @@ def test_pieces_and_submesh_keep_the_input_order():
 
 
 @pytest.mark.parametrize("name", ["R2", "R3"])
-def test_clutter_is_found_exactly_and_the_part_aligned_as_without_it(name):
+def test_clutter_is_found_exactly_and_the_part_aligned_as_without_it(name, monkeypatch):
+    import bofr_core.align._tiebreak as tiebreak
+
+    ties: list = []  # the meshes the boundary tie-break ran on
+    full = tiebreak.break_tie
+
+    def counted(al, mesh, *a, **k):
+        ties.append(mesh.n_vertices)
+        return full(al, mesh, *a, **k)
+
+    monkeypatch.setattr(tiebreak, "break_tie", counted)
     c = case(name, pose=True)
     clean = case("R1", pose=True)
     q = SurfaceQuery(c.cad)
     sel = select_part(c.scan, c.cad, cad_query=q, max_scan_triangles=SMALL)
+    ran_on = list(ties)
     iso = sel.isolation
     assert np.array_equal(iso.excluded, c.clutter_mask())
     if "touching" in c.clutter_vertex_ids:
@@ -52,6 +63,12 @@ def test_clutter_is_found_exactly_and_the_part_aligned_as_without_it(name):
     else:  # the tab cut: the seed's fit refined on the part, not aligned again (within the ICP's tolerance)
         moved = np.linalg.norm(sel.alignment.apply(ref.part.vertices) - ref.alignment.apply(ref.part.vertices), axis=1)
         assert moved.max() < 0.002
+        # The tie-break ran once, on the candidates (tab included), and its verdict stands after the cut: there
+        # it reuses the best fit's refinement of the runner-up; deferred to the part it cost 0.11 s more
+        # (docs/isolate.md, "Measured").
+        chosen = next(h for h in sel.alignment.hypotheses if h.get("chosen"))
+        assert len(ran_on) == 1 and ran_on[0] > sel.aligned_mesh.n_vertices
+        assert chosen.get("chosen_by") and chosen.get("refined_on_part")
 
 
 def test_clean_scan_is_left_whole_and_its_ambiguous_pose_resolved():
