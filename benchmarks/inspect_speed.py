@@ -7,7 +7,8 @@ on a virtual case (``--case A1``: 4,026 scan / 1,134 CAD vertices; ``D``:
 vertices; ``flat``: the issue's held-out flat panel, 4,968 / 1,601, see
 :func:`build_flat`) end to end -- reading, alignment, search, refinement, defects,
 writing the outputs -- each run in a fresh process (Python start-up
-included), and prints the wall time and where it went.
+included, from byte-compiled code as an installed copy runs: each variant's
+tree is compiled first), and prints the wall time and where it went.
 
 This machine is shared and its speed drifts, so variants are compared in
 one run, interleaved (repeat 1: A, B, ...; repeat 2: A, B, ...), as medians
@@ -149,6 +150,18 @@ def _head_tree(tmp: Path) -> Path:
     return dest
 
 
+def _byte_compile(root: Path) -> None:
+    """Byte-compile ``root``'s package, as installing it does.
+
+    With PYTHONDONTWRITEBYTECODE set (as on the development VM) every fresh
+    process would otherwise compile bofr_core from source, about 0.3 s that an
+    installed copy (pip compiles at install; an editable one on first import)
+    never pays. compileall writes the cache whatever that variable says.
+    """
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(root / "bofr_core")], check=True,
+                   stdout=subprocess.DEVNULL)
+
+
 def main() -> None:
     from _common import child_or_args
     from profile_default import build_case, cpu_model
@@ -178,6 +191,8 @@ def main() -> None:
         for v in variants:
             if v.startswith("path:"):
                 roots[v] = str(Path(v[5:]).resolve())
+        for root in sorted(set(roots.values())):
+            _byte_compile(Path(root))
         for k in range(max(1, a.repeat)):
             for v in variants:
                 out = Path(tmp) / f"variant{variants.index(v)}-{k}.json"

@@ -47,6 +47,10 @@ _F32_EXP_FLOOR = math.exp(_F32_FLOOR)
 _F32_MIN_C = 1e-12     # float32 path only if M exp(_F32_FLOOR) <= 1e-12 c: the clip's bias is below 1e-12 of den
 _PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.2 r, reused while they cover r
 _ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
+# The dense E-step's chunks run as this many fixed groups (the thread pool's
+# tasks): each accumulates its own [P1, PX], so the sums are parallel too, and
+# 8 tasks balance two threads when truncation leaves the chunks unequal.
+_CHUNK_GROUPS = 8
 
 
 class EStepResult(NamedTuple):
@@ -318,25 +322,17 @@ class _EStep:
         Xa[:, :3] = self.Xs
         Xa[:, 3] = 1.0
         Xa[:, 4] = self.xxs * (-0.5 * k)
-        rows, lowest, _ = tiles
-        task = partial(self._dense_chunk, Ta, Xa, c, rows, lowest)
-        chunks = range(len(self.starts))
-        parts = [task(i) for i in chunks] if self._pool is None else list(self._pool.map(task, chunks))
-        # Accumulated in chunk order whatever ran them, so any thread count gives
-        # bit-identical sums.
-        Z4 = np.zeros((M, 4))                  # [P1, PX] in row order
         Pt1s = np.empty(N)
         logd = np.empty(N)
-        entries = 0
-        for i, (Z, pt1, ld) in zip(chunks, parts):
-            j0 = self.starts[i]
-            if rows[i] is None:
-                Z4 += Z
-            else:
-                Z4[rows[i]] += Z
-            entries += len(Z) * len(pt1)
-            Pt1s[j0:j0 + len(pt1)] = pt1
-            logd[j0:j0 + len(ld)] = ld
+        task = partial(self._dense_group, Ta, Xa, c, tiles, Pt1s, logd)
+        groups = self._chunk_groups()
+        parts = [task(g) for g in groups] if self._pool is None else list(self._pool.map(task, groups))
+        # Each group sums its chunks in chunk order and the groups are added in
+        # group order, whatever ran them: any thread count gives the same bits.
+        Z4, entries = parts[0]
+        for Zg, n in parts[1:]:
+            Z4 += Zg
+            entries += n
         P1 = np.empty(M)
         PX = np.empty((M, 3))
         P1[self.row_order] = Z4[:, 0]
@@ -380,6 +376,36 @@ class _EStep:
                         else np.zeros(0, dtype=np.intp))
             lowest[i] = -0.5 * k * float(far2[blocks, i].max(initial=0.0))
         return rows, lowest, sure
+
+    def _chunk_groups(self) -> list[range]:
+        """The column chunks in :data:`_CHUNK_GROUPS` fixed runs: the E-step's parallel tasks.
+
+        Fixed by the chunk count alone (never by the thread count), so the
+        summation order, and every bit, is the same for any number of threads.
+        """
+        n = len(self.starts)
+        g = max(1, min(_CHUNK_GROUPS, n))
+        cuts = [n * k // g for k in range(g + 1)]
+        return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
+
+    def _dense_group(self, Ta: np.ndarray, Xa: np.ndarray, c: float, tiles: tuple, Pt1s: np.ndarray,
+                     logd: np.ndarray, group: range) -> tuple[np.ndarray, int]:
+        """Chunks ``group``: their ``[P1, PX]`` sum in row order (M, 4) and entry count;
+        their columns of ``Pt1s`` and ``logd`` (sorted order) are written in place."""
+        rows, lowest, _ = tiles
+        Z4 = np.zeros((self.M, 4))
+        entries = 0
+        for i in group:
+            Z, pt1, ld = self._dense_chunk(Ta, Xa, c, rows, lowest, i)
+            j0 = self.starts[i]
+            if rows[i] is None:
+                Z4 += Z
+            else:
+                Z4[rows[i]] += Z
+            entries += len(Z) * len(pt1)
+            Pt1s[j0:j0 + len(pt1)] = pt1
+            logd[j0:j0 + len(ld)] = ld
+        return Z4, entries
 
     def _buffer(self, size: int, dtype: type = np.float64) -> np.ndarray:
         # One scratch block per thread and dtype: reused, so no page faults per chunk.
