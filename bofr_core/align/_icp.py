@@ -3,10 +3,16 @@
 
 Point-to-plane rows along the CAD normal, plus in-surface rows towards the
 contour for points that overhang it (they fix the in-plane pose of a flat
-panel), Tukey weights, damped Gauss-Newton steps. See docs/align.md.
+panel), Tukey weights, damped Gauss-Newton steps. The last few refinements on
+every vertex are kept (keyed by the inputs' bytes): the boundary tie-break
+refines again a runner-up the best fit has just refined the same way. See
+docs/align.md.
 """
 from __future__ import annotations
 
+import hashlib
+import threading
+from collections import OrderedDict
 from typing import Optional
 
 import numpy as np
@@ -21,6 +27,20 @@ from ._transforms import orthonormalise
 _TUKEY_C = 4.685  # 95 % efficiency constant of Tukey's biweight
 _MAD_TO_SIGMA = 1.4826
 _MAX_STEP_RAD = 0.25  # per-iteration rotation cap: keeps early Gauss-Newton steps sane
+_MEMO: "OrderedDict[bytes, tuple]" = OrderedDict()  # inputs' digest -> answer (a few, most recent last)
+_MEMO_SIZE = 4  # the best fit's winner and runner-up refinements, and a spare pair
+_MEMO_LOCK = threading.Lock()
+
+
+def _digest(P: np.ndarray, w: np.ndarray, R: np.ndarray, t: np.ndarray, query: SurfaceQuery,
+            scalars: tuple) -> bytes:
+    """SHA-1 of everything :func:`icp`'s answer depends on (the surface by its triangles and normals)."""
+    h = hashlib.sha1(repr(scalars).encode())
+    for a in (P, w, R, t, query.a, query.b, query.c, query.face_normals):
+        a = np.ascontiguousarray(a, dtype=np.float64)
+        h.update(repr(a.shape).encode())
+        h.update(a.tobytes())
+    return h.digest()
 
 
 def icp(
@@ -67,7 +87,43 @@ def icp(
     distance : ndarray, shape (k,)
         Point-to-surface distances at the last query (the pose before the last
         update, which moved the points by less than ``tol_mm`` if converged).
+
+    Notes
+    -----
+    The answer depends only on the arguments (``cancel`` aside), so the last
+    :data:`_MEMO_SIZE` answers of uncapped calls (the refinements on every
+    vertex) are kept and a repeated call returns a copy of its answer, bit for
+    bit, after checking ``cancel``: :func:`~._tiebreak.break_tie` refines the
+    best fit's runner-up exactly as :func:`~.best_fit.align_rigid` has just
+    done (0.14 s of 0.9 s on the held-out flat panel of issue 11). The key is
+    the bytes of the points, weights, pose, the query's triangles and normals
+    (and its class), and the scalars; the query's ``k`` is not in it (speed
+    only: the answers are exact either way).
     """
+    if not np.isinf(cap):  # the hypothesis stage: never repeated
+        return _icp(P, w, R, t, query, max_iter, tol_mm, scale_floor, cancel, cap)
+    key = _digest(P, w, R, t, query, (type(query).__module__, type(query).__qualname__, int(max_iter),
+                                      float(tol_mm), float(scale_floor)))
+    with _MEMO_LOCK:  # alignments in several threads (the GUI) share the memo
+        kept = _MEMO.get(key)
+        if kept is not None:
+            _MEMO.move_to_end(key)
+    if kept is not None:
+        check(cancel)
+        R1, t1, it, initial, d = kept
+        return R1.copy(), t1.copy(), it, initial, d.copy()
+    out = _icp(P, w, R, t, query, max_iter, tol_mm, scale_floor, cancel, cap)
+    with _MEMO_LOCK:
+        _MEMO[key] = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in out)
+        while len(_MEMO) > _MEMO_SIZE:
+            _MEMO.popitem(last=False)
+    return out
+
+
+def _icp(P: np.ndarray, w: np.ndarray, R: np.ndarray, t: np.ndarray, query: SurfaceQuery, max_iter: int,
+         tol_mm: float, scale_floor: float, cancel: Optional[CancelToken], cap: float
+         ) -> tuple[np.ndarray, np.ndarray, int, float, np.ndarray]:
+    """:func:`icp` itself (not memoised)."""
     normals = query.face_normals
     it = 0
     initial = float("nan")

@@ -28,6 +28,7 @@ from ._sheet_terms import (
     _cauchy_weight,
     _Data,
     _dihedral,
+    _dot,
     _FaceTracker,
     _Fixed,
     _local_quadratic_smoother,
@@ -56,7 +57,11 @@ def _vertex_order(mesh: Mesh, flaps: np.ndarray) -> np.ndarray:
     A = (mesh.adjacency + kl + sp.identity(n, format="csr")).tocsc()
     A.data[:] = 1.0
     A = A + sp.identity(n, format="csc") * 8.0  # diagonally dominant: no pivoting needed
-    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    # Only the (post-ordered) column order is wanted: SuperLU computes it before and independently of
+    # the numeric factorisation, so an incomplete one that drops every off-diagonal entry returns the
+    # same order as the complete one, 2-3 times faster (tests/core/test_sheet.py checks they agree).
+    lu = sla.spilu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, drop_tol=1e300, fill_factor=1.0,
+                   options=dict(SymmetricMode=True))
     return np.asarray(lu.perm_c, dtype=np.int64).argsort()
 
 
@@ -229,10 +234,15 @@ class SheetModel:
         pos[order] = np.arange(n)
         # Vertex pairs of the contributions, in factor()'s order: triangles (m, 3, 3), vertices, flaps (e, 4, 4).
         groups = [pos[f], pos[np.arange(n)][:, None], pos[self.flaps]]
-        bi = np.concatenate([np.repeat(g, g.shape[1], axis=1).ravel() for g in groups])
-        bj = np.concatenate([np.tile(g, (1, g.shape[1])).ravel() for g in groups])
-        ukeys, blk = np.unique(bi * n + bj, return_inverse=True)
-        blk = blk.ravel()
+        keys = np.concatenate([(g[:, :, None] * n + g[:, None, :]).ravel() for g in groups])
+        # np.unique(keys, return_inverse=True), the block of every contribution, from one (SIMD) argsort.
+        srt = np.argsort(keys)
+        sk = keys[srt]
+        new_key = np.r_[True, sk[1:] != sk[:-1]]
+        ukeys = sk[new_key]
+        blk = np.empty(len(keys), dtype=np.int64)
+        blk[srt] = np.cumsum(new_key) - 1
+        del keys, srt, sk, new_key
         brow, bcol = ukeys // n, ukeys % n
         bptr = np.searchsorted(brow, np.arange(n + 1))
         deg = np.diff(bptr)
@@ -244,19 +254,24 @@ class SheetModel:
         for x in range(3):
             for y in range(3):
                 self.pat_indices[start[brow, x] + 3 * within + y] = 3 * bcol + y
-        # Slot of contribution (r, c) of an element's (3k x 3k) block: block of its vertex pair
-        # (r // 3, c // 3), then row coordinate x = r % 3 and column coordinate y = c % 3.
-        slots, o = [], 0
+        # Slot of contribution (r, c) of an element's (3k x 3k) block: block b of its vertex pair
+        # (r // 3, c // 3), then row coordinate x = r % 3 and column coordinate y = c % 3, i.e.
+        # first[b] + stride[b] x + y; built block-wise in place (the flaps' 144 slots each are most
+        # of the memory: no full-size temporaries).
+        first = 9 * bptr[brow] + 3 * within
+        stride = 3 * deg[brow]
+        xy = np.arange(3)
+        self.pat_inv = np.empty(sum(9 * g.size * g.shape[1] for g in groups), dtype=np.int64)
+        o = ob = 0
         for g in groups:
             k = g.shape[1]
-            b = blk[o:o + len(g) * k * k].reshape(len(g), k, 1, k, 1)
-            o += len(g) * k * k
-            b = np.broadcast_to(b, (len(g), k, 3, k, 3)).reshape(len(g), 9 * k * k)
-            x = np.repeat(np.arange(3 * k) % 3, 3 * k)
-            y = np.tile(np.arange(3 * k) % 3, 3 * k)
-            p = brow[b]
-            slots.append((9 * bptr[p] + 3 * deg[p] * x + 3 * (b - bptr[p]) + y).ravel())
-        self.pat_inv = np.concatenate(slots)
+            b = blk[ob:ob + g.size * k].reshape(len(g), k, 1, k, 1)
+            ob += g.size * k
+            out = self.pat_inv[o:o + 9 * g.size * k].reshape(len(g), k, 3, k, 3)
+            o += 9 * g.size * k
+            out[...] = first[b]
+            out += stride[b] * xy[:, None, None]
+            out += xy
         self.dof_pos = (3 * pos[:, None] + np.arange(3)).ravel()  # old dof -> new dof
         self.nd = 3 * n
 
@@ -296,7 +311,7 @@ class SheetModel:
             return float(st.en.sum())
         if fx.strain_degree is None:
             r = self._strain_values(st.S, fx)
-            return float(np.dot(self.tri_area, np.einsum("mr,mr->m", r, r)))
+            return _dot(self.tri_area, np.einsum("mr,mr->m", r, r))
         # ||r||^2 - g ||P r||^2 (g = strain_release): gradient B^T A (r - g P r), Gauss-Newton
         # matrix H - g U U^T / mu (see factor).
         r = self._strain_values(st.S, None)
@@ -304,7 +319,7 @@ class SheetModel:
             r = r - fx.strain0
         psi = self.strain_space(fx.strain_degree)
         c = np.einsum("m,mrq,mr->q", self.tri_area, psi, r)
-        return float(np.dot(self.tri_area, np.einsum("mr,mr->m", r, r)) - fx.strain_release * np.dot(c, c))
+        return _dot(self.tri_area, np.einsum("mr,mr->m", r, r)) - fx.strain_release * _dot(c, c)
 
     def terms(self, st: _State, fx: _Fixed) -> _Terms:
         """The energy terms at ``st`` with the target, weights and scales of ``fx``."""
@@ -313,9 +328,9 @@ class SheetModel:
         aw = self.vertex_area * fx.w
         return _Terms(
             membrane=float(fx.mu * self._membrane_energy(st, fx)),
-            bending=float(self.kb * np.dot(self.flap_w, dth * dth)),
-            surface=float(np.dot(aw, data.d * data.d)),
-            boundary=(float(fx.beta * np.dot(self.bnd_len, _cauchy_energy(data.db, fx.sb)))
+            bending=float(self.kb * _dot(self.flap_w, dth * dth)),
+            surface=_dot(aw, data.d * data.d),
+            boundary=(float(fx.beta * _dot(self.bnd_len, _cauchy_energy(data.db, fx.sb)))
                       if data.db.size else 0.0),
         )
 
@@ -434,7 +449,7 @@ class SheetModel:
             grad[self.bnd] += (self._boundary_weights(data, fx) * data.db)[:, None] * data.m
         return grad
 
-    def factor(self, st: _State, fx: _Fixed, damping: float) -> Any:
+    def factor(self, st: _State, fx: _Fixed, damping: float, work: Optional[np.ndarray] = None) -> Any:
         """Factorise the damped Gauss-Newton matrix at ``st`` (permuted dof order).
 
         The damping is ``damping * (eps M + l^4 K_h)``: ``M`` the vertex areas,
@@ -445,20 +460,32 @@ class SheetModel:
         smooth, large-scale bending that undoes the sag (its cost falls with
         the fourth power of the wavelength) and, being rotation invariant,
         leaves rigid motions and in-plane sliding free.
+
+        ``work``, a float64 array of ``len(pat_inv)`` entries, receives the
+        contributions (triangles, vertices, flaps, in that order) if given:
+        a registration passes one array to all its calls. A fresh 10-50 MB
+        array per call is mapped and page-faulted anew by malloc once the
+        preparation's own temporaries are small (9 of 64 ms a call on the
+        search mesh of issue 11's flat panel).
         """
         B, _ = self._strain_rows(st)
-        K = np.einsum("m,mri,mrj->mij", fx.mu * self.tri_area, B, B)
+        m, n, e = len(B), self.scan.n_vertices, len(self.flaps)
+        vals = np.empty(len(self.pat_inv)) if work is None else work
+        # In place, as np.concatenate of the three blocks would lay them out (the same values).
+        np.einsum("m,mri,mrj->mij", fx.mu * self.tri_area, B, B, out=vals[:81 * m].reshape(m, 9, 9))
         data = st.data
         # Surface: w a (n n^T) per vertex; boundary: beta w l (m m^T).
         ws = self.vertex_area * fx.w
-        blocks = ws[:, None, None] * np.einsum("ij,ik->ijk", data.normal, data.normal)
+        blocks = vals[81 * m:81 * m + 9 * n].reshape(n, 3, 3)
+        np.einsum("ij,ik->ijk", data.normal, data.normal, out=blocks)
+        blocks *= ws[:, None, None]
         if data.db.size:
             wb = self._boundary_weights(data, fx)
             blocks[self.bnd] += wb[:, None, None] * np.einsum("ij,ik->ijk", data.m, data.m)
         blocks += (damping * self.iso_damping * self.vertex_area)[:, None, None] * np.eye(3)
         # Bending, plus the mesh-scale part of the damping (same shape, see the docstring).
-        Kb = np.einsum("e,ei,ej->eij", (self.kb + damping * self.spacing ** 4) * self.flap_w, st.dtheta, st.dtheta)
-        vals = np.concatenate([K.ravel(), blocks.ravel(), Kb.ravel()])
+        np.einsum("e,ei,ej->eij", (self.kb + damping * self.spacing ** 4) * self.flap_w, st.dtheta, st.dtheta,
+                  out=vals[81 * m + 9 * n:].reshape(e, 12, 12))
         data_arr = np.bincount(self.pat_inv, vals, len(self.pat_indices))
         # The pattern is symmetric, so the CSR arrays read as CSC describe the same matrix.
         H = sp.csc_matrix((data_arr, self.pat_indices, self.pat_indptr), shape=(self.nd, self.nd))
@@ -476,8 +503,8 @@ class SheetModel:
     def damping_norm(self, st: _State, dx: np.ndarray) -> float:
         """``dx^T (eps M + l^4 K_h) dx`` (see :meth:`factor`)."""
         dth = np.einsum("ei,ei->e", st.dtheta, dx[self.flaps].reshape(-1, 12))
-        return float(self.iso_damping * np.dot(self.vertex_area, np.einsum("ij,ij->i", dx, dx))
-                     + self.spacing ** 4 * np.dot(self.flap_w, dth * dth))
+        return float(self.iso_damping * _dot(self.vertex_area, np.einsum("ij,ij->i", dx, dx))
+                     + self.spacing ** 4 * _dot(self.flap_w, dth * dth))
 
     def step(self, lu: Any, grad: np.ndarray) -> np.ndarray:
         """The Gauss-Newton step (n, 3) of the factorised matrix ``lu`` for the half gradient ``grad``."""

@@ -84,31 +84,55 @@ def curvedness(cad: Mesh, samples: int = 400) -> float:
 
 
 def _curvedness(cad: Mesh, samples: int) -> float:
+    ks = _gaussian_curvatures(cad, samples)
+    if not ks:
+        return 0.0
+    v = cad.vertices
+    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+    return float(np.sqrt(abs(float(np.median(ks)))) * diag)
+
+
+def _gaussian_curvatures(cad: Mesh, samples: int) -> list[float]:
+    """Gaussian curvature of the local quartic fit at each sampled CAD vertex with 20 neighbours or more.
+
+    One ball query for all the samples, and their frames and the quartic's
+    columns computed for all at once: elementwise, so every sample gets the
+    bits a one-sample computation gives (before issue 11: one sample at a
+    time, 0.11 s of the search's prepare); the projections and the fits stay
+    one sample at a time (BLAS and LAPACK calls of each sample's size).
+    """
     v = cad.vertices
     n = len(v)
     nrm = cad.vertex_normals()
     h = float(np.median(cad.edge_lengths()))
-    tree = cKDTree(v)
+    picks = np.unique(np.linspace(0, n - 1, min(samples, n)).astype(np.int64))
+    balls = cKDTree(v).query_ball_point(v[picks], 6.0 * h)
+    kept = [(i, np.sort(idx)) for i, idx in zip(picks.tolist(), balls) if len(idx) >= 20]
+    if not kept:
+        return []
+    centre = np.array([i for i, _ in kept], dtype=np.int64)
+    lens = np.array([len(idx) for _, idx in kept], dtype=np.int64)
+    d_all = v[np.concatenate([idx for _, idx in kept])] - v[np.repeat(centre, lens)]
+    nz = nrm[centre]
+    axis = np.where((np.abs(nz[:, 0]) < 0.9)[:, None], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    a = np.cross(nz, axis)
+    for k in range(len(a)):
+        a[k] /= np.linalg.norm(a[k])
+    b = np.cross(nz, a)
+    ends = np.cumsum(lens)
+    xyz = np.empty((len(d_all), 3))
+    for k, (s0, s1) in enumerate(zip(ends - lens, ends)):
+        d = d_all[s0:s1]
+        xyz[s0:s1, 0], xyz[s0:s1, 1], xyz[s0:s1, 2] = d @ a[k], d @ b[k], d @ nz[k]
+    x, y = xyz[:, 0], xyz[:, 1]
+    # Quartic, not quadratic: the higher terms of a cylinder (x^4 / 8 R^3) would leak into the y^2 one.
+    A_all = np.stack([x ** i * y ** j for i in range(5) for j in range(5 - i)], 1)
     ks = []
-    for i in np.unique(np.linspace(0, n - 1, min(samples, n)).astype(np.int64)):
-        idx = tree.query_ball_point(v[i], 6.0 * h)
-        if len(idx) < 20:
-            continue
-        d = v[np.sort(idx)] - v[i]
-        nz = nrm[i]
-        a = np.cross(nz, [1.0, 0.0, 0.0] if abs(nz[0]) < 0.9 else [0.0, 1.0, 0.0])
-        a /= np.linalg.norm(a)
-        b = np.cross(nz, a)
-        x, y, z = d @ a, d @ b, d @ nz
-        # Quartic, not quadratic: the higher terms of a cylinder (x^4 / 8 R^3) would leak into the y^2 one.
-        A = np.stack([x ** i * y ** j for i in range(5) for j in range(5 - i)], 1)
-        c = np.linalg.lstsq(A, z, rcond=None)[0]
+    for s0, s1 in zip(ends - lens, ends):
+        c = np.linalg.lstsq(A_all[s0:s1], xyz[s0:s1, 2], rcond=None)[0]
         hxx, hxy, hyy = 2.0 * c[9], c[6], 2.0 * c[2]  # columns x^2, x y, y^2 of the (i, j) order above
         ks.append(hxx * hyy - hxy * hxy)
-    if not ks:
-        return 0.0
-    diag = float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
-    return float(np.sqrt(abs(float(np.median(ks)))) * diag)
+    return ks
 
 
 def curved_weight(kd: float) -> float:

@@ -21,6 +21,17 @@ from ..mesh import Mesh
 from ..proximity import SurfaceQuery, closest_point_on_triangles
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    """``a . b`` of two vectors (k,) without BLAS: one thread and the same bits whatever the machine.
+
+    OpenBLAS threads a dot product of over 10,000 entries: its bits then depend
+    on the thread count, and waking the second thread for each of the energy's
+    reductions cost 0.45 s of D's 2.7 s refinement on the shared two-core VM
+    (issue 11).
+    """
+    return float(np.einsum("i,i->", a, b))
+
+
 def _polar_2(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Polar decomposition ``F = R S`` of stacked 3x2 matrices.
 
@@ -111,7 +122,7 @@ def _dihedral(x: np.ndarray, flaps: np.ndarray) -> tuple[np.ndarray, np.ndarray]
 
 
 def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: float,
-                              chunk: int = 1 << 20) -> sp.csr_matrix:
+                              chunk: int = 1 << 16) -> sp.csr_matrix:
     """Linear smoother reproducing every locally quadratic field (local quadratic regression).
 
     Row ``i`` gives the value at point ``i`` of the weighted least-squares
@@ -129,7 +140,10 @@ def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: f
     radius : float
         Window radius, mm.
     chunk : int
-        Neighbour pairs processed at a time (bounds the memory).
+        Neighbour pairs processed at a time. Small blocks keep the temporaries
+        in cache and out of fresh pages: 1 << 20 (until issue 11) took 0.40 s
+        on a 5,000-vertex scan's first call, 1 << 16 0.23 s; every row's
+        arithmetic is the same whatever the blocks.
 
     Returns
     -------
@@ -137,17 +151,16 @@ def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: f
         With sorted column indices.
     """
     n = len(points)
-    tree = cKDTree(points)
-    # Every pair within the radius, the point itself included, as a canonical CSR pattern.
-    nbr = tree.sparse_distance_matrix(tree, radius, output_type="coo_matrix").tocsr()
-    nbr.sum_duplicates()
-    nbr.sort_indices()
-    indptr, cols = nbr.indptr, nbr.indices.astype(np.int64)
-    if np.any(np.diff(indptr) == 0) or not np.all(nbr.diagonal() == 0):
-        # sparse_distance_matrix keeps the zero self-distances; make sure every row has its point
-        nbr = (nbr + sp.identity(n, format="csr")).tocsr()
-        nbr.sort_indices()
-        indptr, cols = nbr.indptr, nbr.indices.astype(np.int64)
+    # Every pair within the radius, the point itself included, rows and columns ascending (one sort
+    # of the keys: the pairs as ``sparse_distance_matrix`` finds them, without its distances).
+    pr = cKDTree(points).query_pairs(radius, output_type="ndarray").astype(np.int64)
+    diag = np.arange(n, dtype=np.int64)
+    key = np.sort(np.concatenate([pr[:, 0] * n + pr[:, 1], pr[:, 1] * n + pr[:, 0], diag * (n + 1)]))
+    del pr
+    rows = key // n
+    cols = key - rows * n
+    indptr = np.r_[0, np.cumsum(np.bincount(rows, minlength=n))]
+    del key, rows
     # Tangent frames: the global axis least aligned with the normal, projected.
     ax = np.eye(3)[np.argmin(np.abs(normals), axis=1)]
     t1 = ax - np.einsum("ij,ij->i", ax, normals)[:, None] * normals
@@ -156,21 +169,22 @@ def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: f
     c1 = np.einsum("ij,ij->i", points, t1)
     c2 = np.einsum("ij,ij->i", points, t2)
     vals = np.empty(len(cols))
+    e0 = np.eye(6)[0]
     # Rows in blocks of about `chunk` pairs.
     bounds = np.searchsorted(indptr, np.arange(0, len(cols) + chunk, chunk), side="right") - 1
     bounds = np.unique(np.r_[0, np.clip(bounds, 0, n), n])
     for r0, r1 in zip(bounds[:-1], bounds[1:]):
         p0, p1 = indptr[r0], indptr[r1]
-        cnt = np.diff(indptr[r0:r1 + 1])
-        i = np.repeat(np.arange(r0, r1), cnt)
-        j = cols[p0:p1]
-        pj = points[j]
-        a = np.einsum("ij,ij->i", pj, t1[i])
-        a -= c1[i]
+        li = np.repeat(np.arange(r1 - r0), np.diff(indptr[r0:r1 + 1]))  # row of each pair, in the block
+        pj = points[cols[p0:p1]]
+        tt = np.concatenate([t1[r0:r1], t2[r0:r1]], axis=1)[li]  # both frame vectors in one gather
+        a = np.einsum("ij,ij->i", pj, tt[:, :3])
+        a -= c1[r0:r1][li]
         a /= radius
-        b = np.einsum("ij,ij->i", pj, t2[i])
-        b -= c2[i]
+        b = np.einsum("ij,ij->i", pj, tt[:, 3:])
+        b -= c2[r0:r1][li]
         b /= radius
+        del pj, tt
         q = np.minimum(a * a + b * b, 1.0)
         q = 1.0 - q * np.sqrt(q)
         wt = q * q * q
@@ -182,11 +196,10 @@ def _local_quadratic_smoother(points: np.ndarray, normals: np.ndarray, radius: f
         # X = (1, a, b, a^2, ab, b^2); A[r, c] = sum w X_r X_c is the moment of their product.
         A = mom[:, _QUAD_MOMENTS]
         A += 1e-9 * np.eye(6)  # a few points or a straight row: still solvable
-        g = np.linalg.solve(A, np.broadcast_to(np.eye(6)[0], (r1 - r0, 6))[..., None])[..., 0]
-        li = i - r0
-        v = g[:, 0][li]
+        g = np.linalg.solve(A, np.broadcast_to(e0, (r1 - r0, 6))[..., None])[..., 0][li]
+        v = g[:, 0].copy()
         for k, m in ((1, a), (2, b), (3, aa), (4, ab), (5, bb)):
-            v += g[:, k][li] * m
+            v += g[:, k] * m
         vals[p0:p1] = wt * v
     return sp.csr_matrix((vals, cols, indptr), shape=(n, n))
 

@@ -7,7 +7,7 @@ point-to-plane surface and contour terms with robust weights, minimised by
 Levenberg-Marquardt (:mod:`._sheet_model`, :mod:`._sheet_terms`). The energy,
 the solver and the measurements behind each choice: docs/registration-sheet.md.
 
-Why ~510 lines: the registrar's public face (parameters, prepare, register,
+Why ~520 lines: the registrar's public face (parameters, prepare, register,
 the coarse-to-fine carry) and its LM loop share one state; the model, the
 terms and the rest metric are already in their own modules.
 """
@@ -25,7 +25,7 @@ from ..progress import CancelToken, Progress, ProgressCallback, check, emit
 from ..proximity import SurfaceQuery
 from ..simplify import barycentric
 from ._sheet_model import SheetModel
-from ._sheet_terms import _cauchy_weight, _Data, _Fixed, _gm_weight, _State
+from ._sheet_terms import _cauchy_weight, _Data, _dot, _Fixed, _gm_weight, _State
 from .base import Parameter, RegistrationOutput
 
 __all__ = ["BOUNDARY", "REST_METRICS", "STIFFNESS", "SheetField", "SheetRegistrar"]
@@ -360,14 +360,15 @@ class SheetRegistrar:
         n_factor = 0
         last_move = rms_move = float("inf")
         rejected = 0
+        work = np.empty(len(model.pat_inv))  # the Gauss-Newton assembly's values, reused by every factor()
         while it < self.max_iterations:
             check(cancel)
             g = model.gradient(st, fx)
-            lu = model.factor(st, fx, damping)
+            lu = model.factor(st, fx, damping, work)
             n_factor += 1
             dx = model.step(lu, g)
             # Predicted decrease of the Gauss-Newton model: -2 g.dx - dx.H.dx with (H + D) dx = -g.
-            pred = float(-np.dot(g.ravel(), dx.ravel()) + damping * model.damping_norm(st, dx))
+            pred = -_dot(g.ravel(), dx.ravel()) + damping * model.damping_norm(st, dx)
             trial = model.state(st.x + dx, st, fx)
             gain = st.terms.total - trial.terms.total
             ratio = gain / pred if pred > 0 else -1.0

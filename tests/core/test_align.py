@@ -18,6 +18,7 @@ from bofr_core.align import (
     AlignmentResult, align_rigid, apply_transform, coarse_hypotheses, principal_frame, rotation_angle_deg,
     surface_moments, voxel_subsample,
 )
+from bofr_core.align import _icp
 from bofr_core.errors import Cancelled, InputError
 from bofr_core.mesh import Mesh
 from bofr_core.progress import CancelToken
@@ -341,6 +342,7 @@ def test_deterministic(asym):
     R, t = random_pose(5)
     scan = asym.posed(R, t)
     a = align_rigid(scan, asym.cad)
+    _icp._MEMO.clear()  # computed again, not served from the refinements kept
     b = align_rigid(scan, asym.cad, cad_query=SurfaceQuery(asym.cad))
     assert a.transform.tobytes() == b.transform.tobytes()
     assert a.score == b.score and a.runner_up_score == b.runner_up_score
@@ -416,3 +418,49 @@ def test_bad_input_raises_input_error(asym):
     flat_line = Mesh(np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))
     with pytest.raises(InputError):
         align_rigid(flat_line, asym.cad)
+
+
+class _CountingQuery(SurfaceQuery):
+    """Counts its closest-point queries."""
+
+    def __init__(self, mesh):
+        super().__init__(mesh, k=16)
+        self.calls = 0
+
+    def closest(self, points):
+        self.calls += 1
+        return super().closest(points)
+
+
+def test_icp_refinements_are_kept_bit_for_bit(asym_result, asym):
+    """A repeated uncapped ICP (the tie-break's runner-up refinement) returns a copy of the answer."""
+    scan, _, _, res = asym_result
+    P, w = scan.vertices, scan.vertex_areas()
+    R0, t0 = res.rotation, res.transform[:3, 3]
+    args = (100, 1e-5 * asym.cad.size, 1.0, None)
+    _icp._MEMO.clear()
+    q = _CountingQuery(asym.cad)
+    a = _icp.icp(P, w, R0, t0, q, *args)
+    n = q.calls
+    assert n >= 1
+    a[0][0, 0] = a[4][0] = np.nan  # the caller's copy: the kept answer is not touched
+    b = _icp.icp(P, w, R0, t0, q, *args)
+    assert q.calls == n  # kept: no query
+    _icp._MEMO.clear()
+    c = _icp.icp(P, w, R0, t0, q, *args)
+    assert q.calls == 2 * n
+    for x, y in zip(b, c):
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+    # other weights, or a capped (hypothesis) call: computed, not kept
+    _icp.icp(P, w * (1.0 + 1e-12), R0, t0, q, *args)
+    assert q.calls == 3 * n
+    _icp.icp(P, w, R0, t0, q, *args[:3], None, 1.0)
+    k = q.calls - 3 * n
+    assert k >= 1
+    _icp.icp(P, w, R0, t0, q, *args[:3], None, 1.0)
+    assert q.calls == 3 * n + 2 * k
+    # a kept answer still honours a cancelled token
+    tok = CancelToken()
+    tok.cancel()
+    with pytest.raises(Cancelled):
+        _icp.icp(P, w, R0, t0, q, *args[:3], tok)

@@ -170,6 +170,71 @@ def test_local_quadratic_smoother() -> None:
     assert (k @ bump).max() < 0.5
 
 
+def test_smoother_pattern_and_blocks() -> None:
+    """Every pair within the radius (exact ties on a grid included), the same values whatever the blocks."""
+    from scipy.spatial import cKDTree
+
+    g = np.stack(np.meshgrid(np.arange(30.0), np.arange(20.0)), -1).reshape(-1, 2) * 3.0
+    p = np.c_[g, 1e-3 * (g[:, 0] - 40.0) ** 2]  # a gentle bend: tangent planes differ
+    nrm = np.c_[-2e-3 * (g[:, 0] - 40.0), np.zeros(len(g)), np.ones(len(g))]
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    tree = cKDTree(p)
+    ref = tree.sparse_distance_matrix(tree, 9.0, output_type="coo_matrix").tocsr()
+    ref.sort_indices()
+    k = _local_quadratic_smoother(p, nrm, 9.0)
+    assert np.array_equal(k.indptr, ref.indptr) and np.array_equal(k.indices, ref.indices)
+    for chunk in (1 << 20, 97):
+        assert k.data.tobytes() == _local_quadratic_smoother(p, nrm, 9.0, chunk=chunk).data.tobytes()
+
+
+def test_energy_dot_is_independent_of_blas_threads() -> None:
+    """The energies' dot products do not use (threaded) BLAS: the same bits under any thread limit."""
+    from threadpoolctl import threadpool_limits
+
+    from bofr_core.registration._sheet_terms import _dot
+
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=30_000), rng.normal(size=30_000)  # OpenBLAS threads np.dot over 10,000
+    free = _dot(a, b)
+    with threadpool_limits(1):
+        one = _dot(a, b)
+    assert free == one and isinstance(free, float)
+    assert abs(free - float(np.dot(a, b))) < 1e-10 * np.sqrt(len(a))
+
+
+def test_vertex_order_is_superlu_minimum_degree(registrar: SheetRegistrar) -> None:
+    """The order from the incomplete factorisation is the complete one's (SuperLU orders first)."""
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as sla
+
+    from bofr_core.registration._sheet_model import _vertex_order
+
+    model = registrar._model
+    mesh, flaps, n = model.scan, model.flaps, model.scan.n_vertices
+    kl = sp.coo_matrix((np.ones(2 * len(flaps)), (np.r_[flaps[:, 2], flaps[:, 3]], np.r_[flaps[:, 3], flaps[:, 2]])),
+                       shape=(n, n))
+    A = (mesh.adjacency + kl + sp.identity(n, format="csr")).tocsc()
+    A.data[:] = 1.0
+    A = A + sp.identity(n, format="csc") * 8.0
+    lu = sla.splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options=dict(SymmetricMode=True))
+    order = _vertex_order(mesh, flaps)
+    assert np.array_equal(order, np.asarray(lu.perm_c, dtype=np.int64).argsort())
+    assert not np.array_equal(order, np.arange(n))
+
+
+def test_factor_with_a_work_array(panel: Panel, registrar: SheetRegistrar) -> None:
+    """factor() assembles in the caller's work array the matrix it assembles alone, bit for bit."""
+    model = registrar._model
+    st = model.state(panel.scan.vertices.copy(), None, None)
+    fx = registrar._fixed(st, STIFFNESS.initial, BOUNDARY.initial)
+    g = model.gradient(st, fx)
+    work = np.full(len(model.pat_inv), np.nan)
+    a = model.step(model.factor(st, fx, 0.1), g)
+    b = model.step(model.factor(st, fx, 0.1, work), g)
+    assert a.tobytes() == b.tobytes()
+    assert np.all(np.isfinite(work))
+
+
 def test_stays_at_rest_at_the_truth(panel: Panel, registrar: SheetRegistrar) -> None:
     out = registrar.register(DEFAULT, initial=panel.truth)
     move = out.vertices - panel.truth
@@ -330,6 +395,33 @@ def _sphere_patch(radius: float, scale: float) -> Mesh:
     centre = np.array([0.0, 0.0, radius])
     p = np.c_[uv, z]
     return Mesh(centre + scale * (p - centre), faces)
+
+
+def test_gaussian_curvatures_are_the_one_sample_fits() -> None:
+    """The batched frames and quartic columns give every sample the bits of its own fit."""
+    from scipy.spatial import cKDTree
+
+    from bofr_core.registration._sheet_rest import _gaussian_curvatures
+
+    cad = _sphere_patch(400.0, 1.0)
+    v = cad.vertices.copy()
+    v[:, 2] += 2e-3 * np.sin(v[:, 0] / 7.0)  # not a sphere: the curvatures differ from sample to sample
+    cad = Mesh(v @ np.array([[0.8, 0.0, 0.6], [0.0, 1.0, 0.0], [-0.6, 0.0, 0.8]]).T, cad.faces)
+    nrm, h, tree = cad.vertex_normals(), float(np.median(cad.edge_lengths())), cKDTree(cad.vertices)
+    ref = []
+    for i in np.unique(np.linspace(0, len(v) - 1, 60).astype(np.int64)):
+        idx = tree.query_ball_point(cad.vertices[i], 6.0 * h)
+        if len(idx) < 20:
+            continue
+        d, nz = cad.vertices[np.sort(idx)] - cad.vertices[i], nrm[i]
+        a = np.cross(nz, [1.0, 0.0, 0.0] if abs(nz[0]) < 0.9 else [0.0, 1.0, 0.0])
+        a /= np.linalg.norm(a)
+        x, y, z = d @ a, d @ np.cross(nz, a), d @ nz
+        c = np.linalg.lstsq(np.stack([x ** p * y ** q for p in range(5) for q in range(5 - p)], 1), z, rcond=None)[0]
+        ref.append(2.0 * c[9] * (2.0 * c[2]) - c[6] * c[6])
+    ks = _gaussian_curvatures(cad, 60)
+    assert len(ks) == len(ref) > 20 and len(set(ks)) > 20
+    assert np.array(ks).tobytes() == np.array(ref).tobytes()
 
 
 @pytest.mark.parametrize("rest_metric, worst_um", [("scan", (20.0, 60.0)), ("cad", (0.0, 5.0)), ("smooth", (0.0, 5.0))])
