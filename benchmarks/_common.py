@@ -3,8 +3,9 @@
 
 What several benchmarks do the same way: write a virtual case's files
 (:func:`case_files`), print one line of its scores (:func:`score_line`),
-tabulate its defects (:func:`defect_lines`) and run one measurement in a
-fresh child process of the benchmark itself (:func:`child_or_args`).
+tabulate its defects (:func:`defect_lines`), run one measurement in a
+fresh child process of the benchmark itself (:func:`child_or_args`) and
+byte-compile a tree before its fresh processes are timed (:func:`byte_compile`).
 Imported as ``_common`` (the benchmarks folder is on ``sys.path`` when a
 benchmark runs as ``python benchmarks/NAME.py``); it changes no ``sys.path``
 (a child may import ``bofr_core`` from another tree).
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -75,3 +78,15 @@ def child_or_args(ap: argparse.ArgumentParser, child: Callable[[argparse.Namespa
         child(a)
         return None
     return a
+
+
+def byte_compile(root: Path) -> None:
+    """Byte-compile the ``bofr_core`` package in ``root``, as installing it does.
+
+    With PYTHONDONTWRITEBYTECODE set (as on the development VM) every fresh
+    process would otherwise compile bofr_core from source, about 0.3 s that an
+    installed copy (pip compiles at install; an editable one on first import)
+    never pays. compileall writes the cache whatever that variable says.
+    """
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(Path(root) / "bofr_core")], check=True,
+                   stdout=subprocess.DEVNULL)

@@ -189,7 +189,7 @@ def _md(doc: dict) -> str:
 
 def main() -> None:
     sys.path.insert(0, str(ROOT / "benchmarks"))
-    from _common import child_or_args
+    from _common import byte_compile, child_or_args
 
     ap = argparse.ArgumentParser(description="clutter no slower than the clean scan: interleaved wall times")
     ap.add_argument("--pairs", default=None,
@@ -216,6 +216,8 @@ def main() -> None:
     pairs = [p for p in pairs if want is None or p[0] in want]
     trees = {t if t == "current" else Path(t).name: str(ROOT if t == "current" else Path(t).resolve())
              for t in a.code.split(",") if t}
+    for root in sorted(set(trees.values())):
+        byte_compile(Path(root))   # its fresh processes then start as an installed copy does
     cpu = cpu_model()
     start = uptime()
     print(f"CPU: {cpu}, {os.cpu_count()} cores\n{start}", flush=True)

@@ -119,11 +119,11 @@ def child(a: argparse.Namespace) -> None:
 FLAT_TARGETS = (4969, 1605)
 
 
-def build_flat(directory: Path) -> dict:
-    """Write the held-out flat panel (:data:`FLAT_TARGETS`) to ``directory``; its sizes."""
+def make_flat_case():
+    """The held-out flat panel (:data:`FLAT_TARGETS`) as a :class:`bofr_core.synthetic.Case`."""
     import dataclasses
 
-    from bofr_core.synthetic import assembly, write_case
+    from bofr_core.synthetic import assembly
     from bofr_core.synthetic.conditions import ScanConditions
 
     get_design, resolve_case = assembly.get_design, assembly.resolve_case
@@ -132,9 +132,16 @@ def build_flat(directory: Path) -> dict:
                                      if n == "flat" else get_design(n))
     assembly.resolve_case = lambda n: ("flat", ScanConditions()) if n == "flat" else resolve_case(n)
     try:
-        case = assembly.make_case("flat")
+        return assembly.make_case("flat")
     finally:
         assembly.get_design, assembly.resolve_case = get_design, resolve_case
+
+
+def build_flat(directory: Path) -> dict:
+    """Write the held-out flat panel (:func:`make_flat_case`) to ``directory``; its sizes."""
+    from bofr_core.synthetic import write_case
+
+    case = make_flat_case()
     paths = write_case(case, directory)
     return {"cad": str(paths["cad"]), "scan": str(paths["scan"]), "n_scan": case.scan.n_vertices,
             "n_scan_faces": case.scan.n_faces, "n_cad": case.cad.n_vertices}
@@ -150,20 +157,8 @@ def _head_tree(tmp: Path) -> Path:
     return dest
 
 
-def _byte_compile(root: Path) -> None:
-    """Byte-compile ``root``'s package, as installing it does.
-
-    With PYTHONDONTWRITEBYTECODE set (as on the development VM) every fresh
-    process would otherwise compile bofr_core from source, about 0.3 s that an
-    installed copy (pip compiles at install; an editable one on first import)
-    never pays. compileall writes the cache whatever that variable says.
-    """
-    subprocess.run([sys.executable, "-m", "compileall", "-q", str(root / "bofr_core")], check=True,
-                   stdout=subprocess.DEVNULL)
-
-
 def main() -> None:
-    from _common import child_or_args
+    from _common import byte_compile, child_or_args
     from profile_default import build_case, cpu_model
 
     ap = argparse.ArgumentParser(description="whole-inspection wall time, breakdown and A/B variants")
@@ -192,7 +187,7 @@ def main() -> None:
             if v.startswith("path:"):
                 roots[v] = str(Path(v[5:]).resolve())
         for root in sorted(set(roots.values())):
-            _byte_compile(Path(root))
+            byte_compile(Path(root))
         for k in range(max(1, a.repeat)):
             for v in variants:
                 out = Path(tmp) / f"variant{variants.index(v)}-{k}.json"

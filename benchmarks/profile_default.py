@@ -84,15 +84,26 @@ def load_average() -> list[float]:
 
 
 def build_case(label: str, directory: Path) -> dict:
-    """Write the case ``label`` (``A1``, ``D-sub44000``, ...) to ``directory``; its sizes."""
+    """Write the case ``label`` (``A1``, ``D-sub44000``, ``flat-sub1200000``, ...) to ``directory``; its sizes.
+
+    ``flat`` is the held-out flat panel of issue 11 (``inspect_speed.build_flat``):
+    subdivided, 291,000 and 1.2 million vertices are the issue's own sizes.
+    """
     from bofr_core.synthetic import make_case, subdivided, write_case
+
+    def base_case(name: str):
+        if name == "flat":
+            from inspect_speed import make_flat_case
+
+            return make_flat_case()
+        return make_case(name)
 
     t0 = time.perf_counter()
     if "-sub" in label:
         base, n = label.split("-sub")
-        case = subdivided(make_case(base), int(n))
+        case = subdivided(base_case(base), int(n))
     else:
-        case = make_case(label)
+        case = base_case(label)
     paths = write_case(case, directory)
     return {"cad": str(paths["cad"]), "scan": str(paths["scan"]), "n_scan": case.scan.n_vertices,
             "n_scan_faces": case.scan.n_faces, "n_cad": case.cad.n_vertices,
@@ -394,7 +405,7 @@ def plot(result: dict, path: Path) -> None:
 
 
 def main() -> None:
-    from _common import child_or_args
+    from _common import byte_compile, child_or_args
 
     ap = argparse.ArgumentParser(description="profile of the default inspection against scan size")
     ap.add_argument("--sizes", default=DEFAULT_SIZES)
@@ -412,6 +423,7 @@ def main() -> None:
         return
     cpu = cpu_model()
     print(f"CPU: {cpu}, {os.cpu_count()} cores; load average {load_average()}", flush=True)
+    byte_compile(ROOT)   # the fresh processes then start as an installed copy does
     if a.grid:
         sys.path.insert(0, str(ROOT / "benchmarks"))
         grid = objective_grid([c.strip() for c in a.grid.split(",") if c.strip()])
