@@ -2,8 +2,8 @@
 ==========
 
 ``P1``, ``Pt1``, ``PX`` and the log-likelihood term of a CPD E-step without
-forming ``P``: dense tiles in a compact spatial order (exponents clipped
-before ``exp``), truncated to the tiles within a radius once ``sigma`` is
+forming ``P``: dense tiles in a compact spatial order (compiled,
+:mod:`._cpd_tile`), truncated to the tiles within a radius once ``sigma`` is
 small, or a KD-tree pair list kept as a Verlet list. What the runs on one
 scan and CAD share (the CAD side, the row order, the first E-step) lives in
 an :class:`EStepCache`. Measurements behind every constant:
@@ -23,28 +23,17 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._cpd_common import _D
+from ._cpd_tile import EXPONENT_FLOOR, add_columns, pair_sums, tile_sums
 
 _CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk: stays in L2 (measured fastest)
 _MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
 _SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fraction
 _TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
-# Exponents are clipped here before exp(): exp(-700) ~ 1e-304 is zero against any
-# denominator (>= c > _TINY_C, or >= 1 when shifted), while numpy's float64 exp
-# leaves its SIMD path for inputs in the underflow range and gets 5-12x slower
-# (measured: 4.6M entries, 6 ms for inputs in [-3, 0], 72 ms in [-3000, 0]).
-_EXP_FLOOR = -700.0
-# The dense E-step's exponentials are taken in float32, where numpy has a SIMD
-# exp on AVX2 (float64 has one only with AVX-512F): 6x faster here (8M entries:
-# 11 ms against 67 ms; a whole 50-evaluation BOFR-2 search 1.3x less CPU). The exponents are formed and
-# every sum is taken in float64, so the only change is the rounding of each
-# entry (relative 2^-24 |x| from the exponent, 1 ulp from exp: ~1e-7 on the
-# entries that carry weight). float32 exp leaves its fast path and loses
-# precision below -87.3 (denormals), so exponents are clipped at _F32_FLOOR,
-# where the entry (1.6e-38) is zero against any denominator this path allows
-# (see _F32_MIN_C). docs/registration-cpd.md ("Speed").
-_F32_FLOOR = -87.0
-_F32_EXP_FLOOR = math.exp(_F32_FLOOR)
-_F32_MIN_C = 1e-12     # float32 path only if M exp(_F32_FLOOR) <= 1e-12 c: the clip's bias is below 1e-12 of den
+# The shifted (w ~ 0) path's exponents are clipped here before numpy's exp():
+# exp(-700) ~ 1e-304 is zero against its denominators (>= 1), while numpy's
+# float64 exp leaves its SIMD path in the underflow range and gets 5-12x slower.
+# Every other E-step runs compiled tiles (._cpd_tile), which clip at the same value.
+_EXP_FLOOR = EXPONENT_FLOOR
 _PAIR_PADDING = 1.2               # the sparse E-step keeps pairs within 1.2 r, reused while they cover r
 _ROW_BLOCK = 64                   # moving points per tile row block (dense E-step truncation)
 # The dense E-step's chunks run as this many fixed groups (the thread pool's
@@ -60,24 +49,6 @@ class EStepResult(NamedTuple):
     Pt1: np.ndarray     # (N,) P^T 1: share of each fixed point explained by the moving points
     PX: np.ndarray      # (M, 3) P X
     logden: float       # sum_n log(den_n), the likelihood term of the objective
-
-
-def _exp_of(x: np.ndarray, single: bool, scratch: Optional[np.ndarray] = None, clip: bool = True) -> np.ndarray:
-    """``exp(x)`` of float64 exponents ``x`` (any shape), in place, in float32 if ``single``.
-
-    ``single``: the exponentials are taken in float32 (clipped at _F32_FLOOR
-    when ``clip``; see there) and written back into ``x`` as float64, so every
-    later sum is in float64. ``scratch`` is a float32 array of ``x``'s shape.
-    """
-    if not single:
-        return np.exp(x, out=x)
-    x32 = np.empty(x.shape, np.float32) if scratch is None else scratch
-    x32[...] = x
-    if clip:
-        np.maximum(x32, _F32_FLOOR, out=x32)
-    np.exp(x32, out=x32)
-    x[...] = x32
-    return x
 
 
 def _outlier_c(sigma2: float, w: float, M: int, N: int) -> float:
@@ -228,7 +199,7 @@ class _EStep:
         for name in ("nb", "col_order", "Xs", "xxs", "XR", "starts", "col_lo", "col_hi", "rb", "row_order"):
             setattr(self, name, getattr(self.cache, name))
         self.row_starts = np.arange(0, M, self.rb)
-        self._row_ranges = [np.arange(i, min(M, i + self.rb)) for i in self.row_starts]
+        self._row_block = np.arange(M) // self.rb      # each row's block
         self._ones = np.ones(M)
         self._block_sizes = np.diff(np.r_[self.row_starts, M]).astype(float)
         self._chunk_sizes = np.diff(np.r_[self.starts, self.N]).astype(float)
@@ -314,17 +285,29 @@ class _EStep:
         """The dense path on row-sorted points ``Tp`` with :meth:`_tiles`' ``tiles``."""
         M, N = self.M, self.N
         k = 1.0 / sigma2
-        Ta = np.empty((M, 5))
-        Ta[:, :3] = Tp * k
-        Ta[:, 3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
-        Ta[:, 4] = 1.0
-        Xa = np.empty((N, 5))
-        Xa[:, :3] = self.Xs
-        Xa[:, 3] = 1.0
-        Xa[:, 4] = self.xxs * (-0.5 * k)
+        if c <= _TINY_C:
+            # w ~ 0: the exponents are shifted per fixed point (GEMM path, numpy exp).
+            Ta = np.empty((M, 5))
+            Ta[:, :3] = Tp * k
+            Ta[:, 3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
+            Ta[:, 4] = 1.0
+            Xa = np.empty((N, 5))
+            Xa[:, :3] = self.Xs
+            Xa[:, 3] = 1.0
+            Xa[:, 4] = self.xxs * (-0.5 * k)
+            chunk = partial(self._shifted_chunk, Ta, Xa, c)
+        else:
+            # The compiled tiles (._cpd_tile): exponents [t k, -|t|^2 k/2] . [x, 1] + (-|x|^2 k/2).
+            Tt = np.empty((4, M))
+            np.multiply(Tp.T, k, out=Tt[:3])
+            Tt[3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
+            Xt = np.empty((N, 4))
+            Xt[:, :3] = self.Xs
+            Xt[:, 3] = self.xxs * (-0.5 * k)
+            chunk = partial(self._tile_chunk, Tt, Xt, c)
         Pt1s = np.empty(N)
         logd = np.empty(N)
-        task = partial(self._dense_group, Ta, Xa, c, tiles, Pt1s, logd)
+        task = partial(self._dense_group, chunk, tiles, Pt1s, logd)
         groups = self._chunk_groups()
         parts = [task(g) for g in groups] if self._pool is None else list(self._pool.map(task, groups))
         # Each group sums its chunks in chunk order and the groups are added in
@@ -335,8 +318,8 @@ class _EStep:
             entries += n
         P1 = np.empty(M)
         PX = np.empty((M, 3))
-        P1[self.row_order] = Z4[:, 0]
-        PX[self.row_order] = Z4[:, 1:]
+        P1[self.row_order] = Z4[0]
+        PX[self.row_order] = Z4[1:].T
         Pt1 = np.empty(N)
         Pt1[self.col_order] = Pt1s
         self.dense_fraction.append(entries / max(1, M * N))
@@ -364,17 +347,14 @@ class _EStep:
             near = (gap * gap).sum(axis=2) <= r * r                # (B, C)
             inside = far2 <= r * r                                 # every pair of the tile is within r
             sure = float(self._block_sizes @ inside @ self._chunk_sizes) / max(1, self.M * self.N)
-        rows: list[Optional[np.ndarray]] = []
-        lowest = np.empty(n_chunks)
-        for i in range(n_chunks):
-            if near is None or near[:, i].all():
-                rows.append(None)
-                lowest[i] = -0.5 * k * float(far2[:, i].max(initial=0.0))
-                continue
-            blocks = np.flatnonzero(near[:, i])
-            rows.append(np.concatenate([self._row_ranges[b] for b in blocks]) if len(blocks)
-                        else np.zeros(0, dtype=np.intp))
-            lowest[i] = -0.5 * k * float(far2[blocks, i].max(initial=0.0))
+        if near is None:
+            return [None] * n_chunks, -0.5 * k * far2.max(axis=0, initial=0.0), sure
+        lowest = -0.5 * k * np.where(near, far2, 0.0).max(axis=0, initial=0.0)
+        every = near.all(axis=0)
+        near_rows = near.T[:, self._row_block] if not every.all() else None   # (C, M): row m near chunk i
+        # A chunk's rows: those of its near blocks, ascending (the blocks are runs of rows).
+        rows: list[Optional[np.ndarray]] = [None if every[i] else np.flatnonzero(near_rows[i])
+                                            for i in range(n_chunks)]
         return rows, lowest, sure
 
     def _chunk_groups(self) -> list[range]:
@@ -388,68 +368,71 @@ class _EStep:
         cuts = [n * k // g for k in range(g + 1)]
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
-    def _dense_group(self, Ta: np.ndarray, Xa: np.ndarray, c: float, tiles: tuple, Pt1s: np.ndarray,
-                     logd: np.ndarray, group: range) -> tuple[np.ndarray, int]:
-        """Chunks ``group``: their ``[P1, PX]`` sum in row order (M, 4) and entry count;
+    def _dense_group(self, chunk, tiles: tuple, Pt1s: np.ndarray, logd: np.ndarray,
+                     group: range) -> tuple[np.ndarray, int]:
+        """Chunks ``group``: their ``[P1; PX^T]`` sum in row order (4, M) and entry count;
         their columns of ``Pt1s`` and ``logd`` (sorted order) are written in place."""
         rows, lowest, _ = tiles
-        Z4 = np.zeros((self.M, 4))
+        Z4 = np.zeros((4, self.M))
         entries = 0
         for i in group:
-            Z, pt1, ld = self._dense_chunk(Ta, Xa, c, rows, lowest, i)
             j0 = self.starts[i]
+            j1 = min(self.N, j0 + self.nb)
+            Z = chunk(rows[i], lowest[i], i, Pt1s[j0:j1], logd[j0:j1])
             if rows[i] is None:
                 Z4 += Z
             else:
-                Z4[rows[i]] += Z
-            entries += len(Z) * len(pt1)
-            Pt1s[j0:j0 + len(pt1)] = pt1
-            logd[j0:j0 + len(ld)] = ld
+                add_columns(Z4, rows[i], Z)
+            entries += Z.shape[1] * (j1 - j0)
         return Z4, entries
 
-    def _buffer(self, size: int, dtype: type = np.float64) -> np.ndarray:
-        # One scratch block per thread and dtype: reused, so no page faults per chunk.
-        name = "buf" if dtype is np.float64 else "buf32"
-        buf = getattr(self._local, name, None)
+    def _buffer(self, size: int, name: str = "A") -> np.ndarray:
+        # One scratch block per thread and name: reused, so no page faults per chunk.
+        key = "buf_" + name
+        buf = getattr(self._local, key, None)
         if buf is None or buf.size < size:
-            buf = np.empty(max(size, self.M * self.nb), dtype=dtype)
-            setattr(self._local, name, buf)
+            buf = np.empty(max(size, self.M * (self.nb if name == "A" else 4)))
+            setattr(self._local, key, buf)
         return buf[:size]
 
-    def _dense_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, rows: list, lowest: np.ndarray, i: int):
-        """Column chunk ``i``: ``(Z = A @ [rr, X rr] over its rows (n, 4), Pt1 part, log den part)``."""
+    def _tile_chunk(self, Tt: np.ndarray, Xt: np.ndarray, c: float, sel: Optional[np.ndarray], lowest: float,
+                    i: int, pt1: np.ndarray, logd: np.ndarray) -> np.ndarray:
+        """Column chunk ``i`` over rows ``sel`` (None: all), compiled (:func:`._cpd_tile.tile_sums`):
+        returns ``Z = [P1; PX^T]`` of its rows (4, n); writes its ``pt1`` and ``logd`` (w,)."""
         j0 = self.starts[i]
         j1 = min(self.N, j0 + self.nb)
         w = j1 - j0
-        sel = rows[i]
+        T = Tt if sel is None else np.take(Tt, sel, axis=1)
+        n = T.shape[1]
+        A = self._buffer(n * w).reshape(w, n)
+        Z = self._buffer(4 * n, "Z").reshape(4, n)
+        tile_sums(T, Xt[j0:j1], self.XR[j0:j1], c, A, Z, pt1, logd)
+        return Z
+
+    def _shifted_chunk(self, Ta: np.ndarray, Xa: np.ndarray, c: float, sel: Optional[np.ndarray], lowest: float,
+                       i: int, pt1: np.ndarray, logd: np.ndarray) -> np.ndarray:
+        """Column chunk ``i`` for ``c <= _TINY_C`` (w ~ 0): nothing may underflow, so the
+        exponents are shifted by each fixed point's maximum ``cm``; ``se >= 1`` and
+        ``log(den) = logaddexp(log(se) + cm, log c)``."""
+        j0 = self.starts[i]
+        j1 = min(self.N, j0 + self.nb)
+        w = j1 - j0
         Tr = Ta if sel is None else np.take(Ta, sel, axis=0)
-        A = self._buffer(len(Tr) * w).reshape(len(Tr), w)
+        A = self._buffer(len(Tr) * w).reshape(len(Tr), w)   # (rows, columns) here
         np.dot(Tr, Xa[j0:j1].T, out=A)              # exponents -|x - t|^2/(2 sigma2)
-        if c <= _TINY_C:
-            # w ~ 0 (c ~ 0): nothing may underflow, so shift by the per-point
-            # maximum exponent cm; se >= 1, and log(den) = logaddexp(log(se) + cm, log c).
-            cm = A.max(axis=0) if len(Tr) else np.zeros(w)
-            A -= cm
-            if lowest[i] < _EXP_FLOOR:
-                np.maximum(A, _EXP_FLOOR, out=A)
-            np.exp(A, out=A)
-            se = self._ones[:len(Tr)] @ A
-            logd = np.log(se) + cm
-            if c > 0.0:
-                logd = np.logaddexp(logd, math.log(c))
-            rr = np.exp(cm - logd)       # 1 / (se + c exp(-cm)), for the shifted exponentials
-        else:
-            if len(Tr) * _F32_EXP_FLOOR <= _F32_MIN_C * c:
-                _exp_of(A, True, self._buffer(A.size, np.float32).reshape(A.shape), lowest[i] < _F32_FLOOR)
-            else:
-                if lowest[i] < _EXP_FLOOR:
-                    np.maximum(A, _EXP_FLOOR, out=A)   # exp() leaves its fast path below ~-708
-                np.exp(A, out=A)
-            se = self._ones[:len(Tr)] @ A
-            den = se + c                 # >= c > 0
-            rr = 1.0 / den
-            logd = np.log(den)
-        return A @ (self.XR[j0:j1] * rr[:, None]), se * rr, logd
+        cm = A.max(axis=0) if len(Tr) else np.zeros(w)
+        A -= cm
+        if lowest < _EXP_FLOOR:
+            np.maximum(A, _EXP_FLOOR, out=A)
+        np.exp(A, out=A)
+        se = self._ones[:len(Tr)] @ A
+        ld = np.log(se) + cm
+        if c > 0.0:
+            ld = np.logaddexp(ld, math.log(c))
+        rr = np.exp(cm - ld)         # 1 / (se + c exp(-cm)), for the shifted exponentials
+        pt1[:] = se * rr
+        logd[:] = ld
+        return np.ascontiguousarray((A @ (self.XR[j0:j1] * rr[:, None])).T)
 
     # ---------------------------------------------------------------- sparse
     def _sparse(self, T: np.ndarray, sigma2: float, c: float, r: float) -> EStepResult:
@@ -465,19 +448,8 @@ class _EStep:
             j = pairs["j"].astype(np.intp)
             self._pairs = (T.copy(), r_list, i, j, np.ascontiguousarray(self.X[j]))
         _, _, i, j, Xj = self._pairs
-        d = np.take(T, i, axis=0)
-        d -= Xj
-        d2 = np.einsum("ij,ij->i", d, d)
-        e = _exp_of(d2 * (-0.5 / sigma2), M * _F32_EXP_FLOOR <= _F32_MIN_C * c)
-        e[d2 > r * r] = 0.0     # exact zeros: the sums equal those over the pairs within r
-        se = np.bincount(j, weights=e, minlength=N)
+        se, P1, PX, _ = pair_sums(T, i, j, Xj, sigma2, r, c, M, N)   # compiled (._cpd_tile)
         den = se + c
-        rr = 1.0 / den
-        p = e * np.take(rr, j)
-        P1 = np.bincount(i, weights=p, minlength=M)
-        PX = np.empty((M, 3))
-        for dim in range(3):
-            PX[:, dim] = np.bincount(i, weights=p * Xj[:, dim], minlength=M)
-        Pt1 = se * rr
+        Pt1 = se * (1.0 / den)
         return EStepResult(P1, Pt1, PX, float(np.log(den).sum()))
 

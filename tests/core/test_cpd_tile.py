@@ -1,0 +1,104 @@
+"""The compiled E-step tiles (bofr_core.registration._cpd_tile) against numpy references."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bofr_core.registration._cpd_tile import EXPONENT_FLOOR, add_columns, pair_sums, tile_exp, tile_sums
+
+
+def _tile(n: int, w: int, sigma2: float, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    t = rng.uniform(-1.7, 1.7, size=(n, 3))
+    x = rng.uniform(-1.7, 1.7, size=(w, 3))
+    k = 1.0 / sigma2
+    T = np.ascontiguousarray(np.r_[(t * k).T, [-0.5 * k * (t * t).sum(axis=1)]])
+    X = np.ascontiguousarray(np.c_[x, -0.5 * k * (x * x).sum(axis=1)])
+    d2 = ((x[:, None, :] - t[None, :, :]) ** 2).sum(axis=2)
+    return t, x, T, X, d2
+
+
+def test_exp_is_double_precision_over_the_whole_range():
+    d = np.linspace(EXPONENT_FLOOR, 0.0, 200_001)
+    T = np.zeros((4, len(d)))
+    T[3] = d
+    out = np.empty((1, len(d)))
+    tile_exp(T, np.zeros((1, 4)), out)
+    assert np.max(np.abs(out[0] / np.exp(d) - 1.0)) < 5e-14
+    assert out[0, -1] == 1.0
+
+
+def test_exponents_below_the_floor_are_clipped():
+    T = np.zeros((4, 3))
+    T[3] = [-5000.0, EXPONENT_FLOOR - 1e-9, -1.0]
+    out = np.empty((1, 3))
+    tile_exp(T, np.zeros((1, 4)), out)
+    floor = np.exp(EXPONENT_FLOOR)
+    assert out[0, 0] == pytest.approx(floor, rel=1e-13) and out[0, 1] == out[0, 0]
+    assert out[0, 2] == pytest.approx(np.exp(-1.0), rel=1e-14)
+
+
+def test_an_entry_does_not_depend_on_its_place_in_the_tile():
+    # The vectorised body and the scalar remainder must round alike.
+    v = np.random.default_rng(3).uniform(-60.0, 0.0, 37)
+    outs = []
+    for offset in range(9):
+        T = np.zeros((4, offset + len(v)))
+        T[3, offset:] = v
+        out = np.empty((1, offset + len(v)))
+        tile_exp(T, np.zeros((1, 4)), out)
+        outs.append(out[0, offset:])
+    assert all(np.array_equal(outs[0], o) for o in outs[1:])
+
+
+@pytest.mark.parametrize("sigma2", [3.0, 0.3, 0.02])
+def test_tile_sums_match_numpy(sigma2):
+    n, w, c = 613, 17, 1e-3
+    t, x, T, X, d2 = _tile(n, w, sigma2)
+    XR = np.ascontiguousarray(np.c_[np.ones(w), x])
+    A = np.empty((w, n))
+    Z = np.empty((4, n))
+    pt1 = np.empty(w)
+    logd = np.empty(w)
+    tile_sums(T, X, XR, c, A, Z, pt1, logd)
+    E = np.exp(np.maximum(-0.5 * d2 / sigma2, EXPONENT_FLOOR))
+    den = E.sum(axis=1) + c
+    assert np.allclose(A, E, rtol=1e-11, atol=0)
+    assert np.allclose(pt1, E.sum(axis=1) / den, rtol=1e-11, atol=0)
+    assert np.allclose(logd, np.log(den), rtol=1e-12, atol=1e-14)
+    Zref = (E / den[:, None]).T @ XR
+    assert np.allclose(Z.T, Zref, rtol=1e-10, atol=1e-300)
+
+
+def test_pair_sums_match_bincount_and_drop_pairs_beyond_r():
+    rng = np.random.default_rng(5)
+    M, N, p = 50, 40, 900
+    T = rng.uniform(-1, 1, size=(M, 3))
+    X = rng.uniform(-1, 1, size=(N, 3))
+    i = rng.integers(0, M, p).astype(np.intp)
+    j = rng.integers(0, N, p).astype(np.intp)
+    Xj = np.ascontiguousarray(X[j])
+    sigma2, r, c = 0.05, 0.8, 1e-4
+    se, P1, PX, e = pair_sums(T, i, j, Xj, sigma2, r, c, M, N)
+    d2 = ((T[i] - Xj) ** 2).sum(axis=1)
+    eref = np.where(d2 <= r * r, np.exp(-0.5 * d2 / sigma2), 0.0)
+    assert np.array_equal(e == 0.0, d2 > r * r)
+    assert np.allclose(e, eref, rtol=1e-12, atol=0)
+    seref = np.bincount(j, weights=eref, minlength=N)
+    assert np.allclose(se, seref, rtol=1e-12, atol=0)
+    pref = eref / (seref[j] + c)
+    assert np.allclose(P1, np.bincount(i, weights=pref, minlength=M), rtol=1e-11, atol=0)
+    for dim in range(3):
+        ref = np.bincount(i, weights=pref * Xj[:, dim], minlength=M)
+        assert np.allclose(PX[:, dim], ref, rtol=1e-10, atol=1e-15)
+
+
+def test_add_columns_adds_into_the_given_columns_only():
+    Z4 = np.arange(40.0).reshape(4, 10)
+    before = Z4.copy()
+    rows = np.array([7, 2, 5], dtype=np.intp)
+    Z = np.ones((4, 3)) * np.arange(1, 4)
+    add_columns(Z4, rows, Z)
+    expect = before.copy()
+    expect[:, rows] += Z
+    assert np.array_equal(Z4, expect)
