@@ -23,7 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ._cpd_common import _D
-from ._cpd_tile import EXPONENT_FLOOR, add_columns, pair_sums, tile_sums
+from ._cpd_tile import EXPONENT_FLOOR, LOG2E, add_columns, pair_sums, tile_sums
 
 _CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk: stays in L2 (measured fastest)
 _MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
@@ -297,13 +297,14 @@ class _EStep:
             Xa[:, 4] = self.xxs * (-0.5 * k)
             chunk = partial(self._shifted_chunk, Ta, Xa, c)
         else:
-            # The compiled tiles (._cpd_tile): exponents [t k, -|t|^2 k/2] . [x, 1] + (-|x|^2 k/2).
+            # The compiled tiles (._cpd_tile), base-2 exponents: [t k2, -|t|^2 k2/2] . [x, 1] - |x|^2 k2/2.
+            k2 = k * LOG2E
             Tt = np.empty((4, M))
-            np.multiply(Tp.T, k, out=Tt[:3])
-            Tt[3] = (Tp * Tp).sum(axis=1) * (-0.5 * k)
+            np.multiply(Tp.T, k2, out=Tt[:3])
+            Tt[3] = (Tp * Tp).sum(axis=1) * (-0.5 * k2)
             Xt = np.empty((N, 4))
             Xt[:, :3] = self.Xs
-            Xt[:, 3] = self.xxs * (-0.5 * k)
+            Xt[:, 3] = self.xxs * (-0.5 * k2)
             chunk = partial(self._tile_chunk, Tt, Xt, c)
         Pt1s = np.empty(N)
         logd = np.empty(N)

@@ -1,20 +1,23 @@
 """CPD E-step tiles, compiled
 ============================
 
-The exponentials ``exp(-|x - t|^2 / (2 sigma^2))`` of one dense E-step tile,
-formed and exponentiated in one compiled loop (numba). The numpy path took
-seven passes over each tile (the exponents' GEMM, two casts, a clip, a
-float32 ``exp``): 3.8 ns per entry on the 2-core AMD EPYC VM; this loop takes
-1.3 ns and is accurate to double precision, where the float32 ``exp`` was not.
-The sums over the tile stay in BLAS (:mod:`._cpd_estep`).
+The entries ``exp(-|x - t|^2 / (2 sigma^2))`` of a dense E-step tile and
+their sums, in compiled loops (numba), and the sparse E-step's sums over its
+pair list. The numpy path took seven passes over each tile (the exponents'
+GEMM, two casts, a clip, a float32 ``exp``, two BLAS sums): 3.8 ns per entry
+on the 2-core AMD EPYC VM; these loops take 2.0 ns, with entries accurate to
+1e-11 where the float32 ``exp`` gave 1e-7. Every sum is taken in a fixed
+order, so no bit depends on the thread count or on BLAS.
 
-``exp`` is Cody-Waite range reduction ``d = k ln 2 + f``, ``|f| <= ln 2 / 2``,
-and a degree-11 Taylor polynomial in Estrin's scheme (truncation error
-``0.347^12 / 12! < 7e-15`` relative), scaled by ``2^k`` built in the exponent
-bits. Every multiply-add is an explicit fused multiply-add, so the vectorised
-body and its scalar remainder round alike: an entry's bits do not depend on
-its place in the tile (nor on the thread count). Measurements:
-docs/registration-cpd.md ("Speed").
+The exponents come in base 2 (the caller folds ``log2(e)`` into the
+coordinates, which saves a multiply per entry): ``2^y = 2^k 2^f`` with ``k``
+the nearest integer (rounded by adding 1.5 * 2^52) and ``|f| <= 1/2``; ``2^f``
+is the degree-9 Taylor polynomial of ``exp(f ln 2)`` in Estrin's scheme
+(truncation error ``0.347^10 / 10! < 7e-12`` relative; 9e-12 measured
+including rounding), and ``2^k`` is built in the exponent bits. Every
+multiply-add is an explicit fused multiply-add, so the vectorised body and
+its scalar remainder round alike: an entry's bits do not depend on its place
+in the tile. Measurements: docs/registration-cpd.md ("Speed").
 """
 from __future__ import annotations
 
@@ -23,16 +26,16 @@ from llvmlite import ir
 from numba import njit, types
 from numba.extending import intrinsic
 
-__all__ = ["tile_exp", "tile_sums", "add_columns", "pair_sums", "EXPONENT_FLOOR"]
+__all__ = ["tile_sums", "add_columns", "pair_sums", "EXPONENT_FLOOR", "LOG2E"]
 
-#: Exponents are clipped here: exp(-700) ~ 1e-304 is zero against any
+#: Natural exponents are clipped here: exp(-700) ~ 1e-304 is zero against any
 #: denominator the E-step forms (>= its outlier constant c > 1e-30), and 2^k
 #: stays a normal double (k >= -1010).
 EXPONENT_FLOOR = -700.0
+#: log2(e): natural exponents times this are the kernels' base-2 exponents.
+LOG2E = 1.4426950408889634
 
-_LOG2E = 1.4426950408889634
-_LN2_HI = 6.93147180369123816490e-01      # ln 2 in 32 bits: k * _LN2_HI is exact for |k| < 2^20
-_LN2_LO = 1.90821492927058770002e-10
+_FLOOR2 = EXPONENT_FLOOR * LOG2E
 _ROUND = 6755399441055744.0               # 1.5 * 2^52: adding it rounds to an integer held in the low bits
 
 
@@ -71,33 +74,21 @@ def _float(typingctx, x):
     return sig, codegen
 
 
-_C = [1.0 / float(np.prod(np.arange(1, n + 1))) for n in range(12)]   # 1/n!
-_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9, _C10, _C11 = _C
+_LN2 = 0.6931471805599453
+_C = [_LN2 ** n / float(np.prod(np.arange(1, n + 1))) for n in range(10)]   # (ln 2)^n / n!
+_C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9 = _C
 
 
 @njit(inline="always", cache=True)
-def _exp(d):   # pragma: no cover - compiled
-    """exp(d) for float64 ``d`` in [EXPONENT_FLOOR, ~0]: Cody-Waite and Estrin, see the module docstring."""
-    r = _fma(d, _LOG2E, _ROUND)
-    k = r - _ROUND
-    f = _fma(-k, _LN2_LO, _fma(-k, _LN2_HI, d))
+def _exp2(y):   # pragma: no cover - compiled
+    """2^y for float64 ``y`` in [_FLOOR2, ~0] (see the module docstring)."""
+    y = y if y > _FLOOR2 else _FLOOR2
+    r = y + _ROUND
+    f = y - (r - _ROUND)          # exact (Sterbenz): |f| <= 1/2
     f2 = f * f
     f4 = f2 * f2
     p = _fma(f4, _fma(f2, _fma(f, _C7, _C6), _fma(f, _C5, _C4)), _fma(f2, _fma(f, _C3, _C2), _fma(f, _C1, _C0)))
-    q = _fma(f2, _fma(f, _C11, _C10), _fma(f, _C9, _C8))
-    return _fma(f4 * f4, q, p) * _float((_bits(r) + 1023) << 52)
-
-
-@njit(nogil=True, boundscheck=False, cache=True, error_model="numpy")
-def _tile_exp(T, X, out):   # pragma: no cover - compiled
-    n = T.shape[1]
-    t0, t1, t2, t3 = T[0], T[1], T[2], T[3]
-    for j in range(X.shape[0]):
-        a0, a1, a2, a3 = X[j, 0], X[j, 1], X[j, 2], X[j, 3]
-        row = out[j]
-        for m in range(n):
-            d = _fma(t0[m], a0, _fma(t1[m], a1, _fma(t2[m], a2, t3[m] + a3)))
-            row[m] = _exp(d if d > EXPONENT_FLOOR else EXPONENT_FLOOR)
+    return _fma(f4 * f4, _fma(f, _C9, _C8), p) * _float((_bits(r) + 1023) << 52)
 
 
 _BLOCK = 512    # rows per block of the tile's sums: four rows of Z (16 KB) stay in L1
@@ -113,8 +104,7 @@ def _tile_sums(T, X, XR, c, A, Z, pt1, logd):   # pragma: no cover - compiled
         a0, a1, a2, a3 = X[j, 0], X[j, 1], X[j, 2], X[j, 3]
         row = A[j]
         for m in range(n):
-            d = _fma(t0[m], a0, _fma(t1[m], a1, _fma(t2[m], a2, t3[m] + a3)))
-            row[m] = _exp(d if d > EXPONENT_FLOOR else EXPONENT_FLOOR)
+            row[m] = _exp2(_fma(t0[m], a0, _fma(t1[m], a1, _fma(t2[m], a2, t3[m] + a3))))
         # se_j in eight interleaved partial sums (a fixed order that vectorises).
         s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
         m = 0
@@ -177,8 +167,7 @@ def _pair_sums(T, i, j, Xj, k, r2, c, se, P1, PX, e):   # pragma: no cover - com
         d1 = t[1] - x[1]
         d2 = t[2] - x[2]
         dd = _fma(d0, d0, _fma(d1, d1, d2 * d2))
-        ex = -0.5 * k * dd
-        v = _exp(ex if ex > EXPONENT_FLOOR else EXPONENT_FLOOR) if dd <= r2 else 0.0
+        v = _exp2(-0.5 * k * dd) if dd <= r2 else 0.0
         e[q] = v
         se[j[q]] += v
     rr = np.empty(se.shape[0])
@@ -193,22 +182,6 @@ def _pair_sums(T, i, j, Xj, k, r2, c, se, P1, PX, e):   # pragma: no cover - com
         PX[a, 0] += p * x[0]
         PX[a, 1] += p * x[1]
         PX[a, 2] += p * x[2]
-
-
-def tile_exp(T: np.ndarray, X: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``out[j, m] = exp(T[:3, m] . X[j, :3] + T[3, m] + X[j, 3])``, exponents clipped at :data:`EXPONENT_FLOOR`.
-
-    Parameters
-    ----------
-    T : ndarray, shape (4, n), float64, C-contiguous
-        The moving points of the tile, ``[t / sigma2; -|t|^2 / (2 sigma2)]``.
-    X : ndarray, shape (w, 4), float64, C-contiguous
-        The fixed points of the tile, ``[x, -|x|^2 / (2 sigma2)]``.
-    out : ndarray, shape (w, n), float64, C-contiguous
-        Receives the entries (fixed point by row); returned.
-    """
-    _tile_exp(T, X, out)
-    return out
 
 
 def add_columns(Z4: np.ndarray, rows: np.ndarray, Z: np.ndarray) -> None:
@@ -227,16 +200,18 @@ def tile_sums(T: np.ndarray, X: np.ndarray, XR: np.ndarray, c: float, A: np.ndar
               pt1: np.ndarray, logd: np.ndarray) -> None:
     """One dense E-step tile: its entries, their sums over the moving points, and ``Z = A^T W``.
 
-    ``A[j, m] = exp(-|x_j - t_m|^2 / (2 sigma2))`` as in :func:`tile_exp`;
+    ``A[j, m] = 2^(T[:3, m] . X[j, :3] + T[3, m] + X[j, 3])`` (base-2
+    exponents, clipped at ``EXPONENT_FLOOR * LOG2E``), i.e.
+    ``exp(-|x_j - t_m|^2 / (2 sigma2))`` for the arguments below;
     ``den_j = sum_m A[j, m] + c``; ``W[j] = XR[j] / den_j``;
     ``Z[:, m] = sum_j A[j, m] W[j]``. Every sum in a fixed order.
 
     Parameters
     ----------
     T : ndarray, shape (4, n), C-contiguous
-        ``[t / sigma2; -|t|^2 / (2 sigma2)]`` of the tile's moving points.
+        ``LOG2E [t / sigma2; -|t|^2 / (2 sigma2)]`` of the tile's moving points.
     X : ndarray, shape (w, 4), C-contiguous
-        ``[x, -|x|^2 / (2 sigma2)]`` of its fixed points.
+        ``[x, -LOG2E |x|^2 / (2 sigma2)]`` of its fixed points.
     XR : ndarray, shape (w, 4)
         ``[1, x]`` of its fixed points.
     c : float
@@ -281,5 +256,5 @@ def pair_sums(T: np.ndarray, i: np.ndarray, j: np.ndarray, Xj: np.ndarray, sigma
     P1 = np.zeros(M)
     PX = np.zeros((M, 3))
     e = np.empty(len(i))
-    _pair_sums(np.ascontiguousarray(T, dtype=np.float64), i, j, Xj, 1.0 / sigma2, r * r, c, se, P1, PX, e)
+    _pair_sums(np.ascontiguousarray(T, dtype=np.float64), i, j, Xj, LOG2E / sigma2, r * r, c, se, P1, PX, e)
     return se, P1, PX, e

@@ -275,7 +275,7 @@ def _estep_reference(T: np.ndarray, X: np.ndarray, sigma2: float, c: float):
 def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.MonkeyPatch, sigma2: float) -> None:
     """Small chunks (many compact ones), 1 or 2 threads, truncated or not, down to
     sigma2 where most exponents fall below exp()'s underflow range; the compiled
-    tiles (exponentials to double precision, every sum in float64)."""
+    tiles (each entry to ~1e-11, every sum in float64)."""
     monkeypatch.setattr(estep_mod, "_CHUNK_ENTRIES", 300 * 24)   # 24 columns per chunk
     monkeypatch.setattr(estep_mod, "_ROW_BLOCK", 16)             # 19 row blocks
     Y, X = small_case()
@@ -293,10 +293,10 @@ def test_estep_chunks_threads_truncation_and_underflow(monkeypatch: pytest.Monke
                 Tp = es._sorted_rows(T)
                 out = es._dense(Tp, sigma2, c, es._tiles(Tp, r, 1.0 / sigma2))
             results.append(out)
-            rel = 1e-6 if truncation is not None else 1e-12
+            rel = 1e-6 if truncation is not None else 1e-10
             for got, want in zip(out[:3], ref[:3]):
                 np.testing.assert_allclose(got, want, rtol=rel, atol=rel * np.abs(want).max())
-            assert out[3] == pytest.approx(ref[3], rel=1e-12)
+            assert out[3] == pytest.approx(ref[3], rel=1e-10)
         if truncation is not None and sigma2 <= 1e-3:
             assert es.dense_fraction[-1] < 0.5      # far chunks were skipped
     # the thread count never changes a bit
