@@ -210,21 +210,21 @@ def _sigma2_init(X: np.ndarray, Y: np.ndarray) -> float:
     return num / (_D * M * N)
 
 
-def _sigma2_update(X: np.ndarray, T: np.ndarray, P1: np.ndarray, Pt1: np.ndarray, PX: np.ndarray,
+def _sigma2_update(xx: np.ndarray, T: np.ndarray, P1: np.ndarray, Pt1: np.ndarray, PX: np.ndarray,
                    Np: float) -> float:
-    """The M-step's sigma^2 from the E-step sums at the new points ``T`` (M, 3)."""
-    xPx = float(Pt1 @ (X * X).sum(axis=1))
+    """The M-step's sigma^2 from the E-step sums at the new points ``T`` (M, 3); ``xx`` (N,) is ``|x_n|^2``."""
+    xPx = float(Pt1 @ xx)
     yPy = float(P1 @ (T * T).sum(axis=1))
     trPXT = float(np.einsum("ij,ij->", PX, T))
     return (xPx - 2.0 * trPXT + yPy) / (Np * _D)
 
 
-def _m_step(X: np.ndarray, Y: np.ndarray, U: np.ndarray, eye: np.ndarray, e: EStepResult, Np: float,
+def _m_step(xx: np.ndarray, Y: np.ndarray, U: np.ndarray, eye: np.ndarray, e: EStepResult, Np: float,
             lam: float, sigma2: float, pool: Any) -> MStepResult:
     """Solve for ``W`` (low rank, Woodbury) and update sigma^2."""
     V = woodbury_solve(U, eye, e.P1, e.PX, Y, lam * sigma2, pool)
     T = Y + U @ V
-    return MStepResult(V, T, _sigma2_update(X, T, e.P1, e.Pt1, e.PX, Np))
+    return MStepResult(V, T, _sigma2_update(xx, T, e.P1, e.Pt1, e.PX, Np))
 
 
 def _end_of_iteration(progress: Optional[ProgressCallback], it: int, max_iter: int, sigma2: float,
@@ -375,6 +375,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
     stop = "max_iter"
     it = 0
     eye = np.eye(U.shape[1])
+    xx = (X * X).sum(axis=1)   # |x_n|^2 of the fixed points, for every sigma^2 update
     max_leak = 0.0
     for it in range(1, max_iter + 1):
         check(cancel)
@@ -396,7 +397,7 @@ def _nonrigid_cpd(moving, fixed, lam, beta, w, max_iter, tol, kernel, rank, prog
             U = kernel.U
             eye = np.eye(U.shape[1])
         max_leak = max(max_leak, leak)
-        V, T, sigma2 = _m_step(X, Y, U, eye, e, Np, lam, sigma2, pool_now)
+        V, T, sigma2 = _m_step(xx, Y, U, eye, e, Np, lam, sigma2, pool_now)
         if not (math.isfinite(sigma2) and np.all(np.isfinite(V))):
             raise ConvergenceError(f"CPD diverged at iteration {it}: sigma2={sigma2!r}")
         sigma2, reason = _end_of_iteration(progress, it, max_iter, sigma2, L, ntol, tol)
