@@ -129,7 +129,8 @@ class _Run:
         self.n_out = 3 if settings.elastic_limit else 2
         self.start: dict[tuple[float, ...], dict[str, float]] = {}  # NOMAD's x0 -> exact initial params
         self._ctx: Any = None
-        self._workers = 1
+        self._workers = 1     # cores: the thread budget's total
+        self._processes = 1   # worker processes
         self.guard = TimeGuard(settings.time_limit, settings.eval_time_factor, settings.eval_time_floor)
 
     # ---------------------------------------------------------------- pool
@@ -141,16 +142,22 @@ class _Run:
         _FORK_STATE[self.run_id] = self.bb
         self._ctx = ctx
         self._workers = workers
+        self._processes = workers
         if self.bb.takes_budget:  # shared with the workers: how many of a block's jobs still run
             self.bb.pending = ctx.Value("i", 0)
             self.bb.workers = workers
+            # A process per job of the largest block: a block of 3 on 2 cores then
+            # runs its 3 jobs at once, one thread each (the cores shared), instead
+            # of 2 and then a straggler that gains ~1.25x from the second thread;
+            # the thread budget still counts cores (``workers``), not processes.
+            self._processes = max(workers, self.settings.block_size)
         self._new_executor()
 
     def _new_executor(self) -> None:
-        self.executor = cf.ProcessPoolExecutor(max_workers=self._workers, mp_context=self._ctx,
+        self.executor = cf.ProcessPoolExecutor(max_workers=self._processes, mp_context=self._ctx,
                                                initializer=_child_init, initargs=(os.getpid(),))
         # Fork every worker now, outside NOMAD's callback where possible.
-        for f in [self.executor.submit(_child_ping) for _ in range(self._workers)]:
+        for f in [self.executor.submit(_child_ping) for _ in range(self._processes)]:
             f.result()
 
     def stop_pool(self) -> None:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import os
 import pickle
 
 import numpy as np
@@ -472,6 +473,7 @@ class _BudgetField:
 
     def __init__(self, threads: int, budget: int) -> None:
         self.threads, self.budget = threads, budget
+        self.pid = os.getpid()
 
     def __call__(self, points: np.ndarray) -> np.ndarray:
         return np.zeros_like(points)
@@ -514,3 +516,5 @@ def test_search_gives_a_straggler_the_idle_cores_and_the_same_results() -> None:
     assert {e.field.budget for e in one.evaluations} == {0}            # one process: no budget
     assert {e.field.threads for e in two.evaluations} == {2}           # the pool is always there ...
     assert {e.field.budget for e in two.evaluations} == {1, 2}         # ... and used only when alone
+    # A process per job of a block (block_size 4), the threads counted by cores (2).
+    assert len({e.field.pid for e in two.evaluations}) >= 3
