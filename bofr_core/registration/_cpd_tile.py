@@ -39,6 +39,22 @@ _FLOOR2 = EXPONENT_FLOOR * LOG2E
 _ROUND = 6755399441055744.0               # 1.5 * 2^52: adding it rounds to an integer held in the low bits
 
 
+def _jit(**options):
+    """``numba.njit(cache=True, **options)``, without the cache where numba cannot keep one.
+
+    numba caches beside the source file or in the user's cache directory, and
+    refuses (RuntimeError, at decoration) when the source file is not there,
+    as in a frozen application; the kernels are then compiled in each process
+    (~1.5 s) instead of failing to import.
+    """
+    def decorate(fn):
+        try:
+            return njit(cache=True, **options)(fn)
+        except RuntimeError:
+            return njit(cache=False, **options)(fn)
+    return decorate
+
+
 @intrinsic
 def _fma(typingctx, a, b, c):
     """``a * b + c`` rounded once (LLVM's ``llvm.fma``; vectorises to vfmadd)."""
@@ -79,7 +95,7 @@ _C = [_LN2 ** n / float(np.prod(np.arange(1, n + 1))) for n in range(10)]   # (l
 _C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9 = _C
 
 
-@njit(inline="always", cache=True)
+@_jit(inline="always")
 def _exp2(y):   # pragma: no cover - compiled
     """2^y for float64 ``y`` in [_FLOOR2, ~0] (see the module docstring)."""
     y = y if y > _FLOOR2 else _FLOOR2
@@ -94,7 +110,7 @@ def _exp2(y):   # pragma: no cover - compiled
 _BLOCK = 512    # rows per block of the tile's sums: four rows of Z (16 KB) stay in L1
 
 
-@njit(nogil=True, boundscheck=False, cache=True, error_model="numpy")
+@_jit(nogil=True, boundscheck=False, error_model="numpy")
 def _tile_sums(T, X, XR, c, A, Z, pt1, logd):   # pragma: no cover - compiled
     n = T.shape[1]
     w = X.shape[0]
@@ -148,7 +164,7 @@ def _tile_sums(T, X, XR, c, A, Z, pt1, logd):   # pragma: no cover - compiled
                 z3[m] = _fma(v, w3, z3[m])
 
 
-@njit(nogil=True, boundscheck=False, cache=True, error_model="numpy")
+@_jit(nogil=True, boundscheck=False, error_model="numpy")
 def _add_columns(Z4, rows, Z):   # pragma: no cover - compiled
     for q in range(Z4.shape[0]):
         zq = Z4[q]
@@ -157,7 +173,7 @@ def _add_columns(Z4, rows, Z):   # pragma: no cover - compiled
             zq[rows[r]] += sq[r]
 
 
-@njit(nogil=True, boundscheck=False, cache=True, error_model="numpy")
+@_jit(nogil=True, boundscheck=False, error_model="numpy")
 def _pair_sums(T, i, j, Xj, k, r2, c, se, P1, PX, e):   # pragma: no cover - compiled
     # Pass 1: the pairs' exponentials (zero beyond r) and se, summed in pair order.
     for q in range(i.shape[0]):

@@ -101,3 +101,12 @@ def test_add_columns_adds_into_the_given_columns_only():
     expect = before.copy()
     expect[:, rows] += Z
     assert np.array_equal(Z4, expect)
+
+
+def test_kernels_compile_without_a_cache_where_numba_has_none():
+    """A frozen application has no source files, where numba refuses to cache: compile anyway."""
+    from bofr_core.registration._cpd_tile import _jit
+
+    ns: dict = {}
+    exec(compile("def add_one(x):\n    return x + 1.0\n", "/nonexistent/frozen.py", "exec"), ns)
+    assert _jit(nogil=True)(ns["add_one"])(1.0) == 2.0
