@@ -55,8 +55,11 @@ a = Analysis(  # noqa: F821
     hookspath=[],
     runtime_hooks=[],
     # Never used by the application; some are pulled in by optional imports of its dependencies.
+    # numba's TBB and OpenMP threading layers (for parallel=True, which the CPD tiles do not use:
+    # they release the GIL and run in the E-step's own threads); tbbpool links libtbb, which no
+    # wheel provides.
     excludes=["tkinter", "_tkinter", "IPython", "jupyter", "notebook", "pytest", "hypothesis", "trame",
-              "PyQt5", "PyQt6", "PySide2"],
+              "PyQt5", "PyQt6", "PySide2", "numba.np.ufunc.tbbpool", "numba.np.ufunc.omppool"],
     noarchive=False,
 )
 pyz = PYZ(a.pure)  # noqa: F821

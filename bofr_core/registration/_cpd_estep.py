@@ -17,7 +17,7 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from functools import partial
-from typing import Iterator, NamedTuple, Optional
+from typing import Callable, Iterator, NamedTuple, Optional
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from ._cpd_common import _D
 from ._cpd_tile import EXPONENT_FLOOR, LOG2E, add_columns, pair_sums, tile_sums
 
-_CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk: stays in L2 (measured fastest)
+_CHUNK_ENTRIES = 3 << 16          # ~1.5 MB of float64 per E-step chunk (2^16 .. 3 x 2^17: within 2 %)
 _MAX_CHUNK_BYTES = 64 << 20       # hard bound on any temporary block
 _SPARSE_MAX_FRACTION = 0.01       # use the KD-tree E-step below this pair fraction
 _TINY_C = 1e-30                   # below this the outlier term cannot rescue underflow
@@ -369,7 +369,7 @@ class _EStep:
         cuts = [n * k // g for k in range(g + 1)]
         return [range(a, b) for a, b in zip(cuts[:-1], cuts[1:])]
 
-    def _dense_group(self, chunk, tiles: tuple, Pt1s: np.ndarray, logd: np.ndarray,
+    def _dense_group(self, chunk: Callable[..., np.ndarray], tiles: tuple, Pt1s: np.ndarray, logd: np.ndarray,
                      group: range) -> tuple[np.ndarray, int]:
         """Chunks ``group``: their ``[P1; PX^T]`` sum in row order (4, M) and entry count;
         their columns of ``Pt1s`` and ``logd`` (sorted order) are written in place."""
