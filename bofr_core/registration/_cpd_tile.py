@@ -4,10 +4,11 @@
 The entries ``exp(-|x - t|^2 / (2 sigma^2))`` of a dense E-step tile and
 their sums, in compiled loops (numba), and the sparse E-step's sums over its
 pair list. The numpy path took seven passes over each tile (the exponents'
-GEMM, two casts, a clip, a float32 ``exp``, two BLAS sums): 3.8 ns per entry
-on the 2-core AMD EPYC VM; these loops take 2.0 ns, with entries accurate to
-1e-11 where the float32 ``exp`` gave 1e-7. Every sum is taken in a fixed
-order, so no bit depends on the thread count or on BLAS.
+GEMM, two casts, a clip, a float32 ``exp``, two BLAS sums): 3.9 ns per entry
+on the 2-core AMD EPYC VM; these loops take 2.2 ns
+(benchmarks/cpd_estep_tiles.py), with entries accurate to 1e-11 where the
+float32 ``exp`` gave 1e-7. Every sum is taken in a fixed order, so no bit
+depends on the thread count or on BLAS.
 
 The exponents come in base 2 (the caller folds ``log2(e)`` into the
 coordinates, which saves a multiply per entry): ``2^y = 2^k 2^f`` with ``k``
