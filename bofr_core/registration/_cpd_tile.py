@@ -99,7 +99,7 @@ _C0, _C1, _C2, _C3, _C4, _C5, _C6, _C7, _C8, _C9 = _C
 @_jit(inline="always")
 def _exp2(y):   # pragma: no cover - compiled
     """2^y for float64 ``y`` in [_FLOOR2, ~0] (see the module docstring)."""
-    y = y if y > _FLOOR2 else _FLOOR2
+    y = _FLOOR2 if y < _FLOOR2 else y   # a NaN stays NaN (the EM driver's divergence test sees it)
     r = y + _ROUND
     f = y - (r - _ROUND)          # exact (Sterbenz): |f| <= 1/2
     f2 = f * f

@@ -43,6 +43,11 @@ def test_exponents_below_the_floor_are_clipped():
     assert got[2] == pytest.approx(np.exp(-1.0), rel=1e-13)
 
 
+def test_a_nan_exponent_gives_a_nan_entry_not_the_floor():
+    got = _entries(np.array([np.nan, -1.0]))
+    assert np.isnan(got[0]) and got[1] == pytest.approx(np.exp(-1.0), rel=1e-13)
+
+
 def test_an_entry_does_not_depend_on_its_place_in_the_tile():
     # The vectorised body and the scalar remainder must round alike.
     v = np.random.default_rng(3).uniform(-60.0, 0.0, 37)
